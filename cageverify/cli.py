@@ -1,0 +1,143 @@
+"""The `cageverify` command line: parse, call the library, render.
+
+Exit codes: 0 all good, 1 a violation or refutation found, 2 bad input or
+usage, 3 inconclusive (an unknown verdict, or an internal error of cageverify).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import sys
+from pathlib import Path
+from typing import Annotated, NoReturn
+
+import typer
+from rich.console import Console
+from rich.markup import escape
+from rich.table import Table
+
+from cageverify.errors import InputError
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
+                  help="Formal verification and analysis of rule-based virtual safety cages.")
+out = Console()
+err = Console(stderr=True)
+
+SpecArg = Annotated[str | None, typer.Argument(
+    help="Cage spec: a TOML file or a bundled name. Default: the paper's cages (kuutti2021).",
+    show_default=False)]
+
+_VERDICT_STYLE = {"proved": "green", "refuted": "bold red", "unknown": "yellow", "error": "bold magenta"}
+
+
+def _fail(e: InputError) -> NoReturn:
+    err.print(f"[red]error:[/red] {escape(e.line())}", highlight=False, soft_wrap=True)
+    raise typer.Exit(2)
+
+
+@app.callback()
+def _main(verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Log progress to stderr.")] = False) -> None:
+    logging.basicConfig(level=logging.INFO if verbose else logging.WARNING,
+                        format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+
+
+@app.command()
+def prove(
+    spec: SpecArg = None,
+    json_out: Annotated[bool, typer.Option("--json", help="Print the results as JSON.")] = False,
+    smtlib: Annotated[Path | None, typer.Option(help="Write each query as an SMT-LIB2 file in DIR.",
+                                                metavar="DIR")] = None,
+    cross_check: Annotated[bool, typer.Option("--cross-check",
+                                              help="Re-decide every query with cvc5; fail on disagreement.")] = False,
+    ledger: Annotated[Path | None, typer.Option(help="Also write the verdict ledger and SMT-LIB files to DIR "
+                                                "(as in proofs/<spec>/).", metavar="DIR")] = None,
+    timeout: Annotated[float, typer.Option(help="Per-query solver time limit [s].", min=0.1)] = 30.0,
+) -> None:
+    """Prove or refute the obligations of a cage spec (range, monotone, continuity, arbitration...)."""
+    from cageverify import prover
+    from cageverify import spec as specmod
+
+    try:
+        cages = specmod.resolve(spec)
+    except InputError as e:
+        _fail(e)
+    report = prover.prove(cages, timeout_s=timeout, smtlib_dir=smtlib, cross_check_cvc5=cross_check)
+    if ledger is not None:
+        prover.write_ledger(prover.strip_cross_check(report), cages, ledger)
+    if json_out:
+        print(json.dumps(report.to_json(), indent=2))
+    else:
+        _render_proof(report, cages.source)
+    raise typer.Exit(report.exit_code)
+
+
+def _render_proof(report: object, source: str) -> None:
+    from cageverify.prover import ProofReport
+    from cageverify.prover.engine import format_value
+
+    assert isinstance(report, ProofReport)
+    table = Table(title=f"cageverify prove: {report.spec_name}  (sha256 {report.spec_sha256[:12]}…)",
+                  title_justify="left")
+    table.add_column("obligation", no_wrap=True)
+    table.add_column("verdict")
+    table.add_column("counterexample / reason")
+    table.add_column("s", justify="right")
+    cross = any(r.cross_check for r in report.results)
+    if cross:
+        table.add_column("cvc5")
+    for r in report.results:
+        v = r.verdict.value
+        detail = ""
+        if r.counterexample:
+            detail = ", ".join(f"{k}={format_value(x)}" for k, x in r.counterexample.items())
+        if r.reason:
+            detail = f"{detail}  ({r.reason})" if detail else r.reason
+        row = [escape(r.id), f"[{_VERDICT_STYLE[v]}]{v}[/]", escape(detail), f"{r.seconds:.3f}"]
+        if cross:
+            row.append(escape(r.cross_check or ""))
+        table.add_row(*row)
+    out.print(table)
+    c = report.counts()
+    total = sum(r.seconds for r in report.results)
+    out.print(f"{c['proved']} proved, {c['refuted']} refuted, {c['unknown']} unknown, "
+              f"{c['error']} internal errors, in {total:.2f} s  ({source})", highlight=False, markup=False)
+    for r in report.results:
+        if r.verdict.value == "refuted":
+            cex = ", ".join(f"{k}={format_value(x)}" for k, x in (r.counterexample or {}).items())
+            out.print(f"finding: {r.id} refuted, i.e. NOT ({r.description}); counterexample: {cex}",
+                      highlight=False, markup=False)
+
+
+@app.command()
+def plot(
+    spec: SpecArg = None,
+    output: Annotated[Path, typer.Option("-o", "--output", help="Image file (png, pdf or svg).")] = Path("cages.png"),
+    json_out: Annotated[bool, typer.Option("--json", help="Print the jumps marked as JSON.")] = False,
+) -> None:
+    """Draw each cage's brake curve (the paper's Figure 2), marking the jumps the prover found."""
+    from cageverify import spec as specmod
+    from cageverify.plot import plot_spec
+
+    if output.suffix.lower() not in {".png", ".pdf", ".svg"}:
+        _fail(InputError(output, None, "output must end in .png, .pdf or .svg"))
+    try:
+        cages = specmod.resolve(spec)
+    except InputError as e:
+        _fail(e)
+    jumps = plot_spec(cages, output)
+    if json_out:
+        print(json.dumps({"output": str(output), "jumps": [
+            {"cage": c, "at": str(p), "left": str(left), "right": str(right)} for c, p, left, right in jumps]}))
+    else:
+        for c, p, left, right in jumps:
+            out.print(f"{c}: jump at {p}, from {left} (left) to {right} (right)", highlight=False)
+        out.print(f"wrote {output}", highlight=False)
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    main()

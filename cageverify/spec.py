@@ -1,0 +1,269 @@
+"""The declarative cage specification (TOML) and its exact-number reader.
+
+A spec is read once, validated, and turned into frozen dataclasses whose numbers
+are :class:`fractions.Fraction`: the decimal *as written* (``0.1`` is 1/10, not
+the nearest binary float). Every backend (numpy, torch, z3, exact rationals)
+evaluates the rules from these values, so what is proved is what runs.
+
+Format::
+
+    name = "kuutti2021"
+    description = "..."            # optional
+
+    [[cage]]
+    name = "TH"
+    metric = "time_headway"        # or "time_to_collision"
+    above = 0                      # brake once the metric exceeds the last bound
+    segments = [                   # segment i covers (upto[i-1], upto[i]]; the first (-inf, upto[0]]
+      { upto = 0.5, slope = 0,  intercept = 1 },
+      { upto = 1.0, slope = -1, intercept = 1.5 },
+    ]
+
+A number may be a TOML integer or float, or a string holding a decimal or a
+fraction (``"-5/6"``). Brake values outside [0, 1], rising slopes or jumps are
+*not* spec errors: the spec is well formed and ``cageverify prove`` says what is
+wrong with it.
+"""
+
+from __future__ import annotations
+
+import enum
+import hashlib
+import re
+import tomllib
+from collections.abc import Mapping
+from dataclasses import dataclass
+from fractions import Fraction
+from pathlib import Path
+from typing import Any
+
+from cageverify.errors import SpecError
+
+BUNDLED_DEFAULT = "kuutti2021"
+_BUNDLED_DIR = Path(__file__).parent / "specs"
+
+
+class Metric(enum.Enum):
+    """The risk metric a cage reads. Values are the spec's spelling."""
+
+    TIME_HEADWAY = "time_headway"  # TH = gap / v_host [s]
+    TIME_TO_COLLISION = "time_to_collision"  # TTC = gap / (v_host - v_lead) [s]
+
+
+@dataclass(frozen=True)
+class Segment:
+    """One linear piece ``brake = slope * metric + intercept`` on (previous upto, upto]."""
+
+    upto: Fraction
+    slope: Fraction
+    intercept: Fraction
+
+    def value_at(self, metric: Fraction) -> Fraction:
+        return self.slope * metric + self.intercept
+
+
+@dataclass(frozen=True)
+class Cage:
+    """A piecewise-linear map from a risk metric to a minimum brake value."""
+
+    name: str
+    metric: Metric
+    above: Fraction
+    segments: tuple[Segment, ...]
+
+    @property
+    def bounds(self) -> tuple[Fraction, ...]:
+        return tuple(s.upto for s in self.segments)
+
+
+@dataclass(frozen=True)
+class CageSpec:
+    """A named set of cages; the applied brake is the max over the cages and the policy."""
+
+    name: str
+    description: str
+    cages: tuple[Cage, ...]
+    source: str  # file the spec came from, for messages
+    sha256: str  # of the file's bytes: what a reviewer re-checks with sha256sum
+
+    def cage(self, name: str) -> Cage:
+        for c in self.cages:
+            if c.name == name:
+                return c
+        raise KeyError(name)
+
+    def has_metric(self, metric: Metric) -> bool:
+        return any(c.metric is metric for c in self.cages)
+
+
+# ---------------------------------------------------------------- numbers
+
+
+class _FloatLiteral(str):
+    """A TOML float kept as the text it was written as (tomllib's parse_float hook)."""
+
+
+_DECIMAL = re.compile(r"[+-]?(\d+(\.\d*)?|\.\d+)([eE][+-]?\d+)?")
+_FRACTION = re.compile(r"\s*([+-]?\d+)\s*/\s*([+-]?\d+)\s*")
+
+
+def parse_number(raw: object, source: str, field: str) -> Fraction:
+    """An exact rational from a TOML value, or a :class:`SpecError` naming the field."""
+    if isinstance(raw, bool):  # bool is an int subclass: reject before the int branch
+        raise SpecError(source, field, f"expected a number, got a boolean ({str(raw).lower()})")
+    if isinstance(raw, int):
+        return Fraction(raw)
+    if isinstance(raw, _FloatLiteral):
+        text = str(raw).replace("_", "")
+        if not _DECIMAL.fullmatch(text):
+            raise SpecError(source, field, f"non-finite number {raw!s} is not allowed")
+        return Fraction(text)
+    if isinstance(raw, str):
+        text = raw.strip()
+        m = _FRACTION.fullmatch(text)
+        if m:
+            num, den = int(m.group(1)), int(m.group(2))
+            if den == 0:
+                raise SpecError(source, field, f"fraction {raw!r} has a zero denominator")
+            return Fraction(num, den)
+        if _DECIMAL.fullmatch(text):
+            return Fraction(text)
+        lowered = text.lower().lstrip("+-")
+        if lowered in {"nan", "inf", "infinity"}:
+            raise SpecError(source, field, f"non-finite number {raw!r} is not allowed")
+        raise SpecError(source, field, f"{raw!r} is not a number (write a decimal or a fraction like \"-5/6\")")
+    raise SpecError(source, field, f"expected a number, got {type(raw).__name__}")
+
+
+# ---------------------------------------------------------------- reading
+
+_TOP_KEYS = {"name", "description", "cage"}
+_CAGE_KEYS = {"name", "metric", "above", "segments"}
+_SEGMENT_KEYS = {"upto", "slope", "intercept"}
+
+
+def _check_keys(table: Mapping[str, Any], allowed: set[str], required: set[str],
+                source: str, where: str) -> None:
+    for key in table:
+        if key not in allowed:
+            prefix = f"{where}." if where else ""
+            raise SpecError(source, f"{prefix}{key}",
+                            f"unknown key (allowed: {', '.join(sorted(allowed))})")
+    for key in sorted(required):
+        if key not in table:
+            prefix = f"{where}." if where else ""
+            raise SpecError(source, f"{prefix}{key}", "missing required key")
+
+
+def _string(raw: object, source: str, field: str) -> str:
+    if not isinstance(raw, str):
+        raise SpecError(source, field, f"expected a string, got {type(raw).__name__}")
+    if not raw.strip():
+        raise SpecError(source, field, "must not be empty")
+    return raw
+
+
+def _parse_segment(raw: object, source: str, where: str) -> Segment:
+    if not isinstance(raw, dict):
+        raise SpecError(source, where, f"expected a table {{ upto, slope, intercept }}, got {type(raw).__name__}")
+    _check_keys(raw, _SEGMENT_KEYS, _SEGMENT_KEYS, source, where)
+    return Segment(
+        upto=parse_number(raw["upto"], source, f"{where}.upto"),
+        slope=parse_number(raw["slope"], source, f"{where}.slope"),
+        intercept=parse_number(raw["intercept"], source, f"{where}.intercept"),
+    )
+
+
+def _parse_cage(raw: object, source: str, where: str) -> Cage:
+    if not isinstance(raw, dict):
+        raise SpecError(source, where, f"expected a table, got {type(raw).__name__}")
+    _check_keys(raw, _CAGE_KEYS, _CAGE_KEYS, source, where)
+    name = _string(raw["name"], source, f"{where}.name")
+    metric_raw = raw["metric"]
+    try:
+        metric = Metric(metric_raw)
+    except ValueError:
+        allowed = ", ".join(m.value for m in Metric)
+        raise SpecError(source, f"{where}.metric",
+                        f"unknown metric {metric_raw!r} (allowed: {allowed})") from None
+    above = parse_number(raw["above"], source, f"{where}.above")
+    segs_raw = raw["segments"]
+    if not isinstance(segs_raw, list):
+        raise SpecError(source, f"{where}.segments", f"expected an array of tables, got {type(segs_raw).__name__}")
+    if not segs_raw:
+        raise SpecError(source, f"{where}.segments", "a cage needs at least one segment")
+    segments = tuple(_parse_segment(s, source, f"{where}.segments[{i}]") for i, s in enumerate(segs_raw))
+    for i in range(1, len(segments)):
+        if segments[i].upto <= segments[i - 1].upto:
+            raise SpecError(source, f"{where}.segments[{i}].upto",
+                            f"bounds must be strictly ascending ({_show(segments[i].upto)} "
+                            f"is not above the previous bound {_show(segments[i - 1].upto)})")
+    return Cage(name=name, metric=metric, above=above, segments=segments)
+
+
+def _show(x: Fraction) -> str:
+    return str(x.numerator) if x.denominator == 1 else f"{x.numerator}/{x.denominator}"
+
+
+def loads(text: str, source: str = "<string>", *, sha256: str | None = None) -> CageSpec:
+    """Parse spec text. Raises :class:`SpecError` with file, field and problem."""
+    try:
+        doc = tomllib.loads(text, parse_float=_FloatLiteral)
+    except tomllib.TOMLDecodeError as err:
+        raise SpecError(source, None, f"not valid TOML: {err}") from None
+    _check_keys(doc, _TOP_KEYS, {"name", "cage"}, source, "")
+    name = _string(doc["name"], source, "name")
+    description = doc.get("description", "")
+    if not isinstance(description, str):
+        raise SpecError(source, "description", f"expected a string, got {type(description).__name__}")
+    cages_raw = doc["cage"]
+    if not isinstance(cages_raw, list):
+        raise SpecError(source, "cage", "expected an array of tables ([[cage]])")
+    if not cages_raw:
+        raise SpecError(source, "cage", "a spec needs at least one cage")
+    cages = tuple(_parse_cage(c, source, f"cage[{i}]") for i, c in enumerate(cages_raw))
+    seen: dict[str, int] = {}
+    for i, c in enumerate(cages):
+        if c.name in seen:
+            raise SpecError(source, f"cage[{i}].name",
+                            f"duplicate cage name {c.name!r} (also cage[{seen[c.name]}])")
+        seen[c.name] = i
+    digest = sha256 or hashlib.sha256(text.encode()).hexdigest()
+    return CageSpec(name=name, description=description, cages=cages, source=source, sha256=digest)
+
+
+def load(path: str | Path) -> CageSpec:
+    """Read a spec file. Raises :class:`SpecError` (never a traceback-worthy error)."""
+    p = Path(path)
+    try:
+        data = p.read_bytes()
+    except OSError as err:
+        raise SpecError(p, None, f"cannot read file: {err.strerror or err}") from None
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as err:
+        raise SpecError(p, None, f"not UTF-8 text (byte {err.start})") from None
+    return loads(text, str(p), sha256=hashlib.sha256(data).hexdigest())
+
+
+def bundled_names() -> list[str]:
+    return sorted(f.stem for f in _BUNDLED_DIR.glob("*.toml"))
+
+
+def bundled_path(name: str = BUNDLED_DEFAULT) -> Path:
+    path = _BUNDLED_DIR / f"{name}.toml"
+    if not path.is_file():
+        raise SpecError(name, None, f"no bundled spec of that name (bundled: {', '.join(bundled_names())})")
+    return path
+
+
+def resolve(spec: str | Path | None) -> CageSpec:
+    """A spec from a path, a bundled name, or the bundled default when None."""
+    if spec is None:
+        return load(bundled_path())
+    p = Path(spec)
+    if p.exists():
+        return load(p)
+    if isinstance(spec, str) and "/" not in spec and not spec.endswith(".toml"):
+        return load(bundled_path(spec))
+    raise SpecError(p, None, "no such file")
