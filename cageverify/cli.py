@@ -135,6 +135,35 @@ def plot(
         out.print(f"wrote {output}", highlight=False)
 
 
+@app.command("check-ledger")
+def check_ledger(
+    directory: Annotated[Path, typer.Argument(help="A ledger folder, e.g. proofs/kuutti2021.")],
+    json_out: Annotated[bool, typer.Option("--json", help="Print the checks as JSON.")] = False,
+    timeout: Annotated[float, typer.Option(help="Per-query solver time limit [s].", min=0.1)] = 30.0,
+) -> None:
+    """Re-decide a committed ledger's SMT-LIB files with z3 and cvc5, from the files' text."""
+    from cageverify import prover
+
+    try:
+        checks = prover.check_ledger(directory, timeout_s=timeout)
+    except InputError as e:
+        _fail(e)
+    if json_out:
+        print(json.dumps([{"id": c.id, "verdict": c.verdict, "ok": c.ok,
+                           "answers": {k: list(v) if isinstance(v, tuple) else v for k, v in c.answers.items()},
+                           "problems": list(c.problems)} for c in checks], indent=2))
+    else:
+        table = Table(title=f"ledger {directory}", title_justify="left")
+        for col in ("obligation", "verdict", "z3", "cvc5", "check"):
+            table.add_column(col)
+        for c in checks:
+            ans = {k: ", ".join(v) if isinstance(v, tuple) else "failed" for k, v in c.answers.items()}
+            table.add_row(escape(c.id), c.verdict, ans.get("z3", ""), ans.get("cvc5", ""),
+                          "[green]ok[/]" if c.ok else f"[red]{escape('; '.join(c.problems))}[/]")
+        out.print(table)
+    raise typer.Exit(0 if checks and all(c.ok for c in checks) else 1)
+
+
 def main() -> None:
     app()
 

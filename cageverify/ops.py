@@ -31,7 +31,7 @@ V = TypeVar("V")  # a value: array, tensor, term or scalar
 B = TypeVar("B")  # a boolean of the same backend
 
 
-class Ops(Protocol, Generic[V, B]):  # type: ignore[misc]
+class Ops(Protocol, Generic[V, B]):
     """What a rule may do with values. Every method is elementwise."""
 
     def const(self, x: Fraction) -> V: ...

@@ -19,12 +19,15 @@ from typing import Any
 
 import numpy as np
 
-from cageverify import rules
+from cageverify import kernel, rules
 from cageverify.ops import ExactOps, NumpyOps, ScalarOps, TorchOps, to_exact
 from cageverify.spec import Cage, CageSpec, Metric
 
-#: samples per numpy chunk: small enough that the ~40 temporaries stay in L2 cache
-CHUNK = 4096
+#: samples per numpy chunk: small enough that the temporaries stay in cache
+CHUNK = 8192
+#: from this batch size on, "auto" uses the compiled kernel (its first load costs
+#: ~0.1 s from the disk cache, a few seconds to compile)
+COMPILED_MIN_BATCH = 50_000
 
 
 @dataclass(frozen=True)
@@ -51,13 +54,23 @@ def _is_torch(x: Any) -> bool:
     return mod.startswith("torch")
 
 
-def evaluate(spec: CageSpec, gap_m: Any, v_host_mps: Any, v_lead_mps: Any, action: Any) -> Result:
+def evaluate(spec: CageSpec, gap_m: Any, v_host_mps: Any, v_lead_mps: Any, action: Any, *,
+             backend: str = "auto") -> Result:
     """Evaluate the spec on a batch. Torch tensors in give torch tensors out
     (same dtype and device); anything else is taken as numpy (float64 unless
-    the inputs are already a float array of another width)."""
+    the inputs are already a float array of another width).
+
+    ``backend`` for numpy inputs: ``"numpy"`` (array operations, in chunks),
+    ``"compiled"`` (the kernel generated from the same rules, float64 only),
+    or ``"auto"``: compiled for float64 batches of at least
+    :data:`COMPILED_MIN_BATCH` samples when numba is available, else numpy.
+    Both give bit-identical results.
+    """
+    if backend not in {"auto", "numpy", "compiled"}:
+        raise ValueError(f"unknown backend {backend!r}")
     if _is_torch(gap_m):
         return _evaluate_torch(spec, gap_m, v_host_mps, v_lead_mps, action)
-    return _evaluate_numpy(spec, gap_m, v_host_mps, v_lead_mps, action)
+    return _evaluate_numpy(spec, gap_m, v_host_mps, v_lead_mps, action, backend)
 
 
 def _float_arrays(*xs: Any) -> tuple[np.ndarray, ...]:
@@ -67,12 +80,18 @@ def _float_arrays(*xs: Any) -> tuple[np.ndarray, ...]:
     return tuple(np.broadcast_arrays(*arrs))
 
 
-def _evaluate_numpy(spec: CageSpec, gap: Any, vh: Any, vl: Any, act: Any) -> Result:
+def _evaluate_numpy(spec: CageSpec, gap: Any, vh: Any, vl: Any, act: Any, backend: str) -> Result:
     gap, vh, vl, act = _float_arrays(gap, vh, vl, act)
     shape = gap.shape
     flat = [np.ascontiguousarray(x).reshape(-1) for x in (gap, vh, vl, act)]
     n = flat[0].size
     dtype = flat[0].dtype
+    use_kernel = backend == "compiled" or (
+        backend == "auto" and n >= COMPILED_MIN_BATCH and kernel.available())
+    if use_kernel:
+        if dtype != np.float64:
+            raise ValueError(f"the compiled backend computes in float64, not {dtype}")
+        return _evaluate_compiled(spec, flat, shape)
     ops = NumpyOps(dtype)
     names = [c.name for c in spec.cages]
     out_f = {k: np.empty(n, dtype) for k in ("th", "ttc", "demand", "throttle", "brake", "action")}
@@ -108,6 +127,45 @@ def _evaluate_numpy(spec: CageSpec, gap: Any, vh: Any, vl: Any, act: Any) -> Res
     )
 
 
+def _packed(ops: Any, spec: CageSpec, gap: Any, vh: Any, vl: Any, act: Any) -> list[Any]:
+    """The Result fields in :func:`_field_order`, as one flat list (for the kernel)."""
+    ev = rules.evaluate(ops, spec, gap, vh, vl, act)
+    th = ev.metrics[Metric.TIME_HEADWAY]
+    ttc = ev.metrics[Metric.TIME_TO_COLLISION]
+    arb = ev.arbitration
+    inf = ops.posinf()
+    return [ops.where(th.infinite, inf, th.value), ops.where(ttc.infinite, inf, ttc.value),
+            *[ev.cage_brakes[c.name] for c in spec.cages],
+            arb.demand, arb.throttle, arb.brake, arb.action, arb.intervened, ev.fault]
+
+
+_KERNELS: dict[tuple[str, tuple[Any, ...]], Any] = {}
+
+
+def _kernel_for(spec: CageSpec) -> Any:
+    key = (spec.sha256, spec.cages)
+    fn = _KERNELS.get(key)
+    if fn is None:
+        ops, outs = kernel.trace(lambda o, *xs: _packed(o, spec, *xs), 4)
+        fn = kernel.compile_source(kernel.generate_source(ops, outs))
+        _KERNELS[key] = fn
+    return fn
+
+
+def _evaluate_compiled(spec: CageSpec, flat: list[np.ndarray], shape: tuple[int, ...]) -> Result:
+    n = flat[0].size
+    names = [c.name for c in spec.cages]
+    floats = [np.empty(n) for _ in range(2 + len(names) + 4)]
+    bools = [np.empty(n, bool) for _ in range(2)]
+    _kernel_for(spec)(*flat, *floats, *bools)
+    th, ttc, *rest = (x.reshape(shape) for x in floats)
+    cages, (demand, throttle, brake, action) = rest[:len(names)], rest[len(names):]
+    intervened, fault = (x.reshape(shape) for x in bools)
+    return Result(time_headway_s=th, time_to_collision_s=ttc, cage_brake=dict(zip(names, cages, strict=True)),
+                  demand=demand, throttle=throttle, brake=brake, action=action,
+                  intervened=intervened, fault=fault)
+
+
 def _evaluate_torch(spec: CageSpec, gap: Any, vh: Any, vl: Any, act: Any) -> Result:
     import torch
 
@@ -135,8 +193,8 @@ def _evaluate_torch(spec: CageSpec, gap: Any, vh: Any, vl: Any, act: Any) -> Res
 def evaluate_exact(spec: CageSpec, gap_m: object, v_host_mps: object, v_lead_mps: object,
                    action: object) -> rules.Evaluation[Any, bool]:
     """One sample in exact rational arithmetic (floats are converted exactly)."""
-    xs = [to_exact(x) for x in (gap_m, v_host_mps, v_lead_mps, action)]
-    return rules.evaluate(ExactOps(), spec, *xs)
+    g, v, w, a = (to_exact(x) for x in (gap_m, v_host_mps, v_lead_mps, action))
+    return rules.evaluate(ExactOps(), spec, g, v, w, a)
 
 
 def evaluate_scalar(spec: CageSpec, gap_m: float, v_host_mps: float, v_lead_mps: float,

@@ -20,7 +20,15 @@ import z3
 
 from cageverify import __version__
 from cageverify.io import atomic_write_text
-from cageverify.prover.engine import Query, Result, Verdict, cross_check, decide, reconcile, to_smtlib
+from cageverify.prover.engine import (
+    Query,
+    Result,
+    Verdict,
+    cross_check,
+    decide,
+    reconcile,
+    to_smtlib,
+)
 from cageverify.prover.obligations import catalogue
 from cageverify.spec import CageSpec
 
@@ -125,3 +133,81 @@ def write_ledger(report: ProofReport, spec: CageSpec, directory: Path) -> Path:
 
 def strip_cross_check(report: ProofReport) -> ProofReport:
     return replace(report, results=tuple(replace(r, cross_check=None) for r in report.results))
+
+
+@dataclass(frozen=True)
+class LedgerCheck:
+    id: str
+    verdict: str
+    expected: tuple[str, str]  # the two check-sat answers the verdict implies
+    answers: dict[str, tuple[str, str] | str]  # solver -> answers, or why it failed
+    problems: tuple[str, ...]
+
+    @property
+    def ok(self) -> bool:
+        return not self.problems
+
+
+_EXPECTED = {"proved": ("sat", "unsat"), "refuted": ("sat", "sat")}
+
+
+def check_ledger(directory: Path, *, solvers: tuple[str, ...] = ("z3", "cvc5"),
+                 timeout_s: float = 30.0) -> list[LedgerCheck]:
+    """Re-decide a committed ledger's SMT-LIB files from their text, independently
+    of the encoder: each file's SHA-256 must match the ledger and each solver's
+    answers must match the recorded verdict."""
+    from cageverify.errors import InputError
+
+    directory = Path(directory)
+    path = directory / "ledger.json"
+    try:
+        doc = json.loads(path.read_text())
+        entries = doc["results"]
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise InputError(path, None, f"not a readable verdict ledger ({err})") from None
+    out = []
+    for i, e in enumerate(entries):
+        try:
+            oid, verdict, rel, digest = e["id"], e["verdict"], e["smtlib"], e["smtlib_sha256"]
+        except (KeyError, TypeError):
+            raise InputError(path, f"results[{i}]", "missing id, verdict, smtlib or smtlib_sha256") from None
+        problems: list[str] = []
+        expected = _EXPECTED.get(verdict, ("?", "?"))
+        if verdict not in _EXPECTED:
+            problems.append(f"verdict {verdict!r} is not re-checkable")
+        try:
+            text = (directory / rel).read_text()
+        except OSError as err:
+            out.append(LedgerCheck(oid, verdict, expected, {}, (f"cannot read {rel}: {err.strerror}",)))
+            continue
+        if hashlib.sha256(text.encode()).hexdigest() != digest:
+            problems.append(f"{rel} does not match its recorded SHA-256")
+        answers: dict[str, tuple[str, str] | str] = {}
+        for solver in solvers:
+            try:
+                got = _z3_script(text, timeout_s) if solver == "z3" else cross_check(text, oid, timeout_s)
+            except RuntimeError as err:
+                answers[solver] = str(err)
+                problems.append(f"{solver} failed: {err}")
+                continue
+            answers[solver] = got
+            if got != expected:
+                problems.append(f"{solver} answers {got[0]}, {got[1]}; the verdict {verdict} implies "
+                                f"{expected[0]}, {expected[1]}")
+        out.append(LedgerCheck(oid, verdict, expected, answers, tuple(problems)))
+    return out
+
+
+def _z3_script(text: str, timeout_s: float) -> tuple[str, str]:
+    """Run an SMT-LIB2 script through z3's own parser (not our encoder)."""
+    ctx = z3.Context()
+    s = z3.Solver(ctx=ctx)
+    s.set("timeout", max(1, int(timeout_s * 1000)))
+    answers = []
+    # split at the check-sat commands: each chunk is parsed and added in turn
+    for chunk in text.split("(check-sat)")[:-1]:
+        s.from_string(chunk)
+        answers.append(str(s.check()))
+    if len(answers) != 2:
+        raise RuntimeError(f"expected 2 check-sat commands, found {len(answers)}")
+    return answers[0], answers[1]

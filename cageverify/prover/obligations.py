@@ -131,7 +131,7 @@ def cage_monotone(cage: Cage) -> Query:
     def replay(cex: Counterexample) -> str | None:
         mlo, mhi = cex[f"{cage.name}.metric@lo"], cex[f"{cage.name}.metric@hi"]
         assert not isinstance(mlo, bool) and not isinstance(mhi, bool)
-        if mlo is None and mhi is not None or (mlo is not None and mhi is not None and mlo > mhi):
+        if (mlo is None and mhi is not None) or (mlo is not None and mhi is not None and mlo > mhi):
             return "counterexample violates lo <= hi"
         elo, ehi = _exact_cage(cage, mlo), _exact_cage(cage, mhi)
         if elo >= ehi:

@@ -1,0 +1,48 @@
+# cageverify: two commands set everything up on a fresh machine.
+#   make prove   venv + install + `cageverify prove` on the paper's cages
+#   make test    venv + install + lint + type check + the whole test suite
+PYTHON ?= python3.11
+VENV   ?= .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.installed
+
+.PHONY: prove test lint typecheck pytest property fast mutation-fast bench ledger plot clean
+
+$(STAMP): pyproject.toml constraints.txt
+	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -c constraints.txt -e '.[test]'
+	@touch $(STAMP)
+
+prove: $(STAMP)
+	$(BIN)/cageverify prove; rc=$$?; [ $$rc -le 1 ] || exit $$rc  # exit 1 = a finding, shown above
+
+lint: $(STAMP)
+	$(BIN)/ruff check cageverify tests property_tests bench
+
+typecheck: $(STAMP)
+	$(BIN)/mypy cageverify
+
+pytest: $(STAMP)
+	$(BIN)/python -m pytest
+
+test: lint typecheck pytest mutation-fast
+
+property: $(STAMP)
+	$(BIN)/python -m pytest property_tests
+
+mutation-fast: $(STAMP)
+	$(BIN)/python bench/mutation.py --fast
+
+bench: $(STAMP)
+	$(BIN)/python bench/bench_prove.py
+	$(BIN)/python bench/bench_arbitration.py
+
+ledger: $(STAMP)
+	$(BIN)/cageverify prove --ledger proofs/kuutti2021 > /dev/null; rc=$$?; [ $$rc -le 1 ] || exit $$rc
+
+plot: $(STAMP)
+	$(BIN)/cageverify plot -o proofs/kuutti2021/cages.png
+
+clean:
+	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache .hypothesis build *.egg-info

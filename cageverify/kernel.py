@@ -1,0 +1,258 @@
+"""Compiled kernels traced from the rules: the same function, one fused loop.
+
+The rules in :mod:`cageverify.rules` are evaluated once under :class:`TraceOps`,
+which records every operation into a small expression graph instead of
+computing. The graph is printed as a scalar Python loop and compiled with
+numba. So the compiled kernel is *generated from* the one rule implementation,
+not a second hand-written one; a differential test checks it against the numpy
+backend bit for bit.
+
+Each scalar operation reproduces numpy's elementwise semantics exactly:
+IEEE arithmetic (numba's ``error_model="numpy"``: x/0 gives inf or NaN, no
+exception), NaN-propagating ``maximum``/``minimum`` that, like numpy, return
+the second argument on ties (which decides the sign of a zero), comparisons
+false on NaN.
+
+Generated modules are cached on disk (``$CAGEVERIFY_CACHE``, default
+``~/.cache/cageverify``) by the hash of their source, with numba's own cache
+beside them, so a second process loads the kernel instead of compiling it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib.util
+import logging
+import os
+import sys
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from fractions import Fraction
+from pathlib import Path
+from typing import Any
+
+from cageverify.io import atomic_write_text
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class Sym:
+    """A traced value: the index of its node."""
+
+    node: int
+
+
+@dataclass(frozen=True)
+class Node:
+    op: str
+    args: tuple[int, ...] = ()
+    value: float | None = None  # for "const"
+    kind: str = "f"  # "f" float, "b" boolean
+
+
+class TraceOps:
+    """An :class:`~cageverify.ops.Ops` backend that records instead of computing.
+
+    Identical sub-expressions are shared (hash-consing), so the generated loop
+    computes each of them once.
+    """
+
+    name = "trace"
+
+    def __init__(self) -> None:
+        self.nodes: list[Node] = []
+        self._index: dict[Node, int] = {}
+        self.inputs: list[int] = []
+
+    def _add(self, node: Node) -> Sym:
+        idx = self._index.get(node)
+        if idx is None:
+            idx = len(self.nodes)
+            self.nodes.append(node)
+            self._index[node] = idx
+        return Sym(idx)
+
+    def input(self) -> Sym:
+        s = Sym(len(self.nodes))
+        self.nodes.append(Node("input", (), float(len(self.inputs))))
+        self.inputs.append(s.node)
+        return s
+
+    def const(self, x: Fraction) -> Sym:
+        return self._add(Node("const", (), float(x)))
+
+    def posinf(self) -> Sym:
+        return self._add(Node("const", (), float("inf")))
+
+    def _f(self, op: str, *args: Sym) -> Sym:
+        return self._add(Node(op, tuple(a.node for a in args)))
+
+    def _b(self, op: str, *args: Sym) -> Sym:
+        return self._add(Node(op, tuple(a.node for a in args), kind="b"))
+
+    def add(self, a: Sym, b: Sym) -> Sym:
+        return self._f("add", a, b)
+
+    def sub(self, a: Sym, b: Sym) -> Sym:
+        return self._f("sub", a, b)
+
+    def mul(self, a: Sym, b: Sym) -> Sym:
+        return self._f("mul", a, b)
+
+    def div(self, a: Sym, b: Sym) -> Sym:
+        return self._f("div", a, b)
+
+    def neg(self, a: Sym) -> Sym:
+        return self._f("neg", a)
+
+    def maximum(self, a: Sym, b: Sym) -> Sym:
+        return self._f("maximum", a, b)
+
+    def minimum(self, a: Sym, b: Sym) -> Sym:
+        return self._f("minimum", a, b)
+
+    def lt(self, a: Sym, b: Sym) -> Sym:
+        return self._b("lt", a, b)
+
+    def le(self, a: Sym, b: Sym) -> Sym:
+        return self._b("le", a, b)
+
+    def and_(self, a: Sym, b: Sym) -> Sym:
+        return self._b("and", a, b)
+
+    def or_(self, a: Sym, b: Sym) -> Sym:
+        return self._b("or", a, b)
+
+    def not_(self, a: Sym) -> Sym:
+        return self._b("not", a)
+
+    def where(self, c: Sym, a: Sym, b: Sym) -> Sym:
+        kind = self.nodes[a.node].kind
+        return self._add(Node("where", (c.node, a.node, b.node), kind=kind))
+
+    def is_finite(self, a: Sym) -> Sym:
+        return self._b("isfinite", a)
+
+
+_TEMPLATES = {
+    "add": "{0} + {1}",
+    "sub": "{0} - {1}",
+    "mul": "{0} * {1}",
+    "div": "{0} / {1}",
+    "neg": "-{0}",
+    # numpy: NaN propagates; on ties the second argument is returned
+    "maximum": "{0} if ({0} > {1} or {0} != {0}) else {1}",
+    "minimum": "{0} if ({0} < {1} or {0} != {0}) else {1}",
+    "lt": "{0} < {1}",
+    "le": "{0} <= {1}",
+    "and": "{0} and {1}",
+    "or": "{0} or {1}",
+    "not": "not {0}",
+    "where": "{1} if {0} else {2}",
+    "isfinite": "math.isfinite({0})",
+}
+
+
+def generate_source(ops: TraceOps, outputs: Sequence[Sym], name: str = "kernel") -> str:
+    """A numba-compilable module: ``name(inputs..., outputs...)`` over 1-D arrays."""
+    live = _live(ops, outputs)
+    n_in = len(ops.inputs)
+    ins = [f"x{i}" for i in range(n_in)]
+    outs = [f"y{i}" for i in range(len(outputs))]
+    lines = [
+        "# generated by cageverify.kernel from cageverify.rules: do not edit",
+        "import math",
+        "import numba",
+        "",
+        "",
+        '@numba.njit(cache=True, error_model="numpy", nogil=True)',
+        f"def {name}({', '.join(ins + outs)}):",
+        f"    for i in range({ins[0]}.shape[0]):",
+    ]
+    for idx in sorted(live):
+        node = ops.nodes[idx]
+        if node.op == "input":
+            assert node.value is not None
+            lines.append(f"        t{idx} = x{int(node.value)}[i]")
+        elif node.op == "const":
+            lines.append(f"        t{idx} = {_literal(node.value)}")
+        else:
+            args = [f"t{a}" for a in node.args]
+            lines.append(f"        t{idx} = {_TEMPLATES[node.op].format(*args)}")
+    for j, sym in enumerate(outputs):
+        lines.append(f"        {outs[j]}[i] = t{sym.node}")
+    return "\n".join(lines) + "\n"
+
+
+def _literal(v: float | None) -> str:
+    if v is None:
+        raise ValueError("constant without a value")
+    if v == float("inf"):
+        return "math.inf"
+    if v == float("-inf"):
+        return "-math.inf"
+    return repr(v)  # repr round-trips a double exactly
+
+
+def _live(ops: TraceOps, outputs: Sequence[Sym]) -> set[int]:
+    live: set[int] = set()
+    stack = [s.node for s in outputs]
+    while stack:
+        i = stack.pop()
+        if i in live:
+            continue
+        live.add(i)
+        stack.extend(ops.nodes[i].args)
+    live.update(ops.inputs)
+    return live
+
+
+def cache_dir() -> Path:
+    root = os.environ.get("CAGEVERIFY_CACHE")
+    return Path(root) if root else Path.home() / ".cache" / "cageverify"
+
+
+_LOADED: dict[str, Callable[..., None]] = {}
+
+
+def compile_source(source: str, name: str = "kernel") -> Callable[..., None]:
+    """Compile a generated module (memoised in-process, cached on disk)."""
+    digest = hashlib.sha256(source.encode()).hexdigest()[:20]
+    fn = _LOADED.get(digest)
+    if fn is not None:
+        return fn
+    path = cache_dir() / "kernels" / f"k_{digest}.py"
+    if not path.is_file() or path.read_text() != source:
+        atomic_write_text(path, source)
+    spec = importlib.util.spec_from_file_location(f"cageverify_kernel_{digest}", path)
+    if spec is None or spec.loader is None:
+        raise ImportError(f"cannot load generated kernel {path}")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # numba's disk cache re-imports the module by name
+    spec.loader.exec_module(module)
+    fn = getattr(module, name)
+    _LOADED[digest] = fn
+    log.info("loaded kernel %s", path)
+    return fn
+
+
+def available() -> bool:
+    """Whether numba can be imported (the compiled path is an acceleration only)."""
+    try:
+        import numba  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def trace(fn: Callable[..., Sequence[Any]], n_inputs: int) -> tuple[TraceOps, list[Sym]]:
+    """Run ``fn(ops, *inputs)`` under tracing; it returns the output symbols."""
+    ops = TraceOps()
+    inputs = [ops.input() for _ in range(n_inputs)]
+    outputs = list(fn(ops, *inputs))
+    return ops, outputs
+
+
+def output_kinds(ops: TraceOps, outputs: Sequence[Sym]) -> list[str]:
+    return [ops.nodes[s.node].kind for s in outputs]
