@@ -105,6 +105,10 @@ class NumpyOps:
     def is_finite(self, a: Any) -> Any:
         return np.isfinite(a)
 
+    def posinf(self) -> Any:
+        """+inf, for presenting an infinite metric (never used by the rules)."""
+        return self.dtype(np.inf)
+
 
 class TorchOps:
     """torch tensors of one float dtype on one device. Constants are 0-d tensors."""
@@ -167,6 +171,10 @@ class TorchOps:
 
     def is_finite(self, a: Any) -> Any:
         return self._t.isfinite(a)
+
+    def posinf(self) -> Any:
+        """+inf, for presenting an infinite metric (never used by the rules)."""
+        return self._t.tensor(float("inf"), dtype=self.dtype, device=self.device)
 
 
 class Z3Ops:

@@ -1,0 +1,230 @@
+"""The batched vehicle-following simulator: N episodes stepped in one call.
+
+Each episode is independent and reproducible from its own seed (or scenario):
+episode i of a batch is identical, step for step, to the same episode run
+alone. Finished episodes are frozen (their state no longer changes and their
+rewards are 0) until :meth:`VectorFollowing.reset` restarts them; there is no
+implicit autoreset, so a trainer decides when a done episode is replaced, and
+no reset is ever recorded as a transition.
+
+The step itself is :func:`cageverify.sim.loop.closed_loop`, run through the
+kernel compiled from it (or its numpy evaluation when numba is missing).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from cageverify import kernel, rules
+from cageverify.ops import NumpyOps
+from cageverify.sim.dynamics import VehicleParams
+from cageverify.sim.lead import LeadParams, NaturalisticLead
+from cageverify.sim.loop import RewardParams, closed_loop, output_names
+from cageverify.sim.scenario import Scenario
+from cageverify.spec import CageSpec, Metric
+from cageverify.spec import resolve as resolve_spec
+
+EPISODE_STEPS = 7500  # 5 min at 25 Hz (PAPER.md)
+TH_OBS_CAP_S = 10.0
+#: observation bounds (float32 Box): v [m/s], v_dot [m/s^2], v_rel = v_host - v_lead [m/s], TH [s]
+OBS_LOW = np.array([0.0, -15.0, -80.0, 0.0], dtype=np.float32)
+OBS_HIGH = np.array([80.0, 15.0, 80.0, TH_OBS_CAP_S], dtype=np.float32)
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    vehicle: VehicleParams = field(default_factory=VehicleParams)
+    lead: LeadParams = field(default_factory=LeadParams)
+    reward: RewardParams = field(default_factory=RewardParams)
+    episode_steps: int = EPISODE_STEPS
+    friction_range: tuple[float, float] = (0.4, 1.0)  # mu drawn per episode (PAPER.md)
+    init_headway_s: tuple[float, float] = (1.5, 3.0)  # initial TH drawn per episode
+    init_speed_offset_mps: tuple[float, float] = (-3.0, 3.0)  # v_host - v_lead at reset
+
+
+class _LeadBank:
+    """The lead accelerations of every episode, in per-episode blocks of steps.
+
+    Episode i reads its own sequence (naturalistic, from its seed, or the
+    scenario's script) at its own position, so batching changes nothing.
+    """
+
+    def __init__(self, n: int, dt: float, lead: LeadParams, block: int = 2048) -> None:
+        self.dt, self.params, self.block = dt, lead, block
+        self.accel = np.zeros((n, block))
+        self.emerg = np.ones((n, block))  # 1.0: no governor (emergency or scripted)
+        self.pos = np.zeros(n, dtype=np.int64)
+        self.sources: list[NaturalisticLead | np.ndarray | None] = [None] * n
+        self.offset = np.zeros(n, dtype=np.int64)  # scripted: steps already loaded
+        self._base = np.arange(n) * block
+
+    def start(self, i: int, seed: int | None, scenario: Scenario | None) -> None:
+        if scenario is not None:
+            self.sources[i] = scenario.lead_accel(self.dt)
+        else:
+            self.sources[i] = NaturalisticLead(seed if seed is not None else 0, self.dt, self.params,
+                                               block=self.block)
+        self.offset[i] = 0
+        self._fill(i)
+
+    def _fill(self, i: int) -> None:
+        src = self.sources[i]
+        if isinstance(src, NaturalisticLead):
+            src._refill()
+            self.accel[i], self.emerg[i] = src._accel, src._emerg
+        elif src is not None:  # scripted: the next chunk, zeros past its end, no governor
+            lo = int(self.offset[i])
+            chunk = src[lo:lo + self.block]
+            self.accel[i] = 0.0
+            self.accel[i, :chunk.size] = chunk
+            self.emerg[i] = True
+            self.offset[i] = lo + self.block
+        self.pos[i] = 0
+
+    def next(self, running: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        for i in np.flatnonzero(running & (self.pos >= self.block)):
+            self._fill(int(i))
+        flat = self._base + np.minimum(self.pos, self.block - 1)
+        a, e = self.accel.take(flat), self.emerg.take(flat)
+        self.pos += running
+        return a, e
+
+
+def _compiled_step(spec: CageSpec, cfg: SimConfig) -> Any:
+    def traced(ops: Any, *xs: Any) -> list[Any]:
+        gap, v, a, v_lead, act, desired, emergency, mu, cage_on = xs
+        out = closed_loop(ops, spec, cfg.vehicle, cfg.reward, gap, v, a, v_lead, act, desired, emergency,
+                          mu, cage_on, lead=cfg.lead)
+        return [out[k] for k in output_names(spec)]
+
+    ops, outs = kernel.trace(traced, 9)
+    return kernel.compile_source(kernel.generate_source(ops, outs))
+
+
+class VectorFollowing:
+    """N vehicle-following episodes. Observation [v, v_dot, v_rel, TH], action in [-1, 1]."""
+
+    def __init__(self, num_envs: int, spec: CageSpec | None = None, *, cage_enabled: bool = True,
+                 config: SimConfig | None = None, backend: str = "auto") -> None:
+        if num_envs < 1:
+            raise ValueError("num_envs must be at least 1")
+        self.n = num_envs
+        self.spec = spec if spec is not None else resolve_spec(None)
+        self.cfg = config or SimConfig()
+        self.dt = float(self.cfg.vehicle.dt_s)
+        self.names = output_names(self.spec)
+        use_kernel = backend == "compiled" or (backend == "auto" and kernel.available())
+        self._kernel = _compiled_step(self.spec, self.cfg) if use_kernel else None
+        self.cage_on = np.full(num_envs, 1.0 if cage_enabled else 0.0)
+        z = np.zeros(num_envs)
+        self.gap, self.v, self.a, self.v_lead, self.mu = z.copy(), z.copy(), z.copy(), z.copy(), z.copy()
+        self.t = np.zeros(num_envs, dtype=np.int64)
+        self.limit = np.full(num_envs, self.cfg.episode_steps, dtype=np.int64)
+        self.done = np.ones(num_envs, dtype=bool)
+        self.collided = np.zeros(num_envs, dtype=bool)
+        self._leads = _LeadBank(num_envs, self.dt, self.cfg.lead)
+        self._bool_outputs = {"intervened", "fault", "collision"}
+        self.last: dict[str, np.ndarray] = {}
+
+    # ------------------------------------------------------------ reset
+
+    def reset(self, seeds: Sequence[int] | int | None = None, *, indices: Sequence[int] | None = None,
+              scenarios: Sequence[Scenario | None] | None = None) -> np.ndarray:
+        """(Re)start episodes ``indices`` (default all) from seeds and/or scenarios."""
+        idx = list(range(self.n)) if indices is None else list(indices)
+        if isinstance(seeds, int):
+            seed_list: list[int | None] = [seeds + i for i in range(len(idx))]
+        elif seeds is None:
+            seed_list = [None] * len(idx)
+        else:
+            seed_list = list(seeds)
+        scen = list(scenarios) if scenarios is not None else [None] * len(idx)
+        if len(seed_list) != len(idx) or len(scen) != len(idx):
+            raise ValueError("need one seed or scenario per reset episode")
+        for j, i in enumerate(idx):
+            self._reset_one(i, seed_list[j], scen[j])
+        return self.observe()
+
+    def _reset_one(self, i: int, seed: int | None, scenario: Scenario | None) -> None:
+        cfg = self.cfg
+        if scenario is not None:
+            self.gap[i], self.v[i], self.v_lead[i] = scenario.gap_m, scenario.v_host_mps, scenario.v_lead_mps
+            self.a[i], self.mu[i] = scenario.a_host_mps2, scenario.friction
+            self.limit[i] = scenario.steps(self.dt)
+        else:
+            if seed is None:
+                raise ValueError("a naturalistic episode needs a seed")
+            # the initial state has its own stream, the lead process another (spawned from the seed)
+            init_seq, _ = np.random.SeedSequence(seed).spawn(2)
+            rng = np.random.default_rng(init_seq)
+            lp = cfg.lead
+            v_lead = rng.uniform(lp.v_min_mps, lp.v_max_mps)
+            v_host = max(0.0, v_lead + rng.uniform(*cfg.init_speed_offset_mps))
+            self.v_lead[i], self.v[i], self.a[i] = v_lead, v_host, 0.0
+            self.gap[i] = max(v_host, 1.0) * rng.uniform(*cfg.init_headway_s)
+            self.mu[i] = rng.uniform(*cfg.friction_range)
+            self.limit[i] = cfg.episode_steps
+        lead_seed = None if seed is None else int(np.random.SeedSequence(seed).spawn(2)[1].generate_state(1)[0])
+        self._leads.start(i, lead_seed, scenario)
+        self.t[i] = 0
+        self.done[i] = False
+        self.collided[i] = False
+
+    # ------------------------------------------------------------ step
+
+    def observe(self) -> np.ndarray:
+        obs = np.empty((self.n, 4), dtype=np.float32)
+        obs[:, 0] = self.v
+        obs[:, 1] = self.a
+        obs[:, 2] = self.v - self.v_lead
+        with np.errstate(divide="ignore", invalid="ignore"):
+            th = rules.metrics(NumpyOps(), self.gap, self.v, self.v_lead)[Metric.TIME_HEADWAY]
+        obs[:, 3] = np.where(th.infinite, TH_OBS_CAP_S, np.minimum(th.value, TH_OBS_CAP_S))
+        return np.clip(obs, OBS_LOW, OBS_HIGH)
+
+    def step(self, actions: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, np.ndarray]]:
+        """Advance every running episode one step. Returns (obs, reward, terminated,
+        truncated, info); ``info`` holds per-env arrays of the pre-step cage outputs."""
+        act = np.asarray(actions, dtype=np.float64).reshape(self.n)
+        running = ~self.done
+        desired, emergency = self._leads.next(running)
+        pre = {"gap_m": self.gap.copy(), "v_host_mps": self.v.copy(), "v_lead_mps": self.v_lead.copy(),
+               "a_host_mps2": self.a.copy()}
+        out = {k: np.empty(self.n, dtype=bool if k in self._bool_outputs else np.float64) for k in self.names}
+        if self._kernel is not None:
+            self._kernel(self.gap, self.v, self.a, self.v_lead, act, desired, emergency, self.mu, self.cage_on,
+                         *[out[k] for k in self.names])
+        else:
+            with np.errstate(all="ignore"):
+                res = closed_loop(NumpyOps(), self.spec, self.cfg.vehicle, self.cfg.reward, self.gap, self.v,
+                                  self.a, self.v_lead, act, desired, emergency, self.mu, self.cage_on,
+                                  lead=self.cfg.lead)
+            for k in self.names:
+                out[k][...] = res[k]
+        # frozen episodes keep their state
+        for name, arr in (("gap_m", self.gap), ("v_host_mps", self.v), ("a_host_mps2", self.a),
+                          ("v_lead_mps", self.v_lead)):
+            np.copyto(arr, out[name], where=running)
+        self.t += running
+        reward = np.where(running, out["reward"], 0.0)
+        terminated = running & out["collision"]
+        truncated = running & ~terminated & (self.t >= self.limit)
+        self.collided |= terminated
+        self.done |= terminated | truncated
+        info = out
+        info.update({f"pre:{k}": v for k, v in pre.items()})
+        info["action"] = act
+        info["running"] = running
+        info["step"] = self.t - running
+        info["mu"] = self.mu.copy()
+        info["cage_enabled"] = self.cage_on > 0.5
+        self.last = info
+        obs = np.empty((self.n, 4), dtype=np.float32)
+        obs[:, 0], obs[:, 1], obs[:, 2], obs[:, 3] = out["obs_v"], out["obs_a"], out["obs_vrel"], out["obs_th_s"]
+        if not running.all():
+            np.copyto(obs, self.observe(), where=~running[:, None])
+        return obs, reward, terminated, truncated, info
