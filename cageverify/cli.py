@@ -135,6 +135,94 @@ def plot(
         out.print(f"wrote {output}", highlight=False)
 
 
+@app.command()
+def simulate(
+    policy: Annotated[str, typer.Option(help="Driver: idm or random.")] = "idm",
+    episodes: Annotated[int, typer.Option(help="Naturalistic episodes, seeds SEED..SEED+N-1.", min=1)] = 1,
+    seed: Annotated[int, typer.Option(help="First episode seed.")] = 0,
+    scenario: Annotated[list[Path] | None, typer.Option(help="Scenario TOML file(s) instead of naturalistic episodes.")] = None,
+    spec: Annotated[str | None, typer.Option(help="Cage spec (file or bundled name); default kuutti2021.")] = None,
+    no_cage: Annotated[bool, typer.Option("--no-cage", help="Record the cage's demands but do not apply them.")] = False,
+    out_dir: Annotated[Path | None, typer.Option("--out", "-o", help="Write one Parquet trace per episode here.")] = None,
+    json_out: Annotated[bool, typer.Option("--json", help="Print the episode summaries as JSON.")] = False,
+) -> None:
+    """Drive a policy in the vehicle-following simulator, optionally recording traces."""
+    from cageverify import spec as specmod
+    from cageverify.sim import scenario as scenmod
+    from cageverify.sim.policies import IDMPolicy, RandomPolicy
+    from cageverify.sim.rollout import as_json, rollout
+
+    policies = {"idm": lambda: IDMPolicy(), "random": lambda: RandomPolicy(seed)}
+    if policy not in policies:
+        _fail(InputError(None, "--policy", f"unknown policy {policy!r} (allowed: {', '.join(policies)})"))
+    try:
+        cages = specmod.resolve(spec)
+        scens = [scenmod.load(p) for p in scenario] if scenario else None
+    except InputError as e:
+        _fail(e)
+    from rich.progress import Progress
+
+    with Progress(console=err, transient=True, disable=json_out) as prog:
+        task = prog.add_task("simulating", total=None)
+        rows = rollout(policies[policy](), seeds=None if scens else list(range(seed, seed + episodes)),
+                       scenarios=scens, spec=cages, cage_enabled=not no_cage, trace_dir=out_dir,
+                       progress=lambda k, n: prog.update(task, completed=k, total=n))
+    if json_out:
+        print(json.dumps(as_json(rows), indent=2))
+    else:
+        table = Table(title=f"simulate: {policy}, cage {'off' if no_cage else cages.name}", title_justify="left")
+        for col in ("episode", "steps", "return", "collided", "interventions", "trace"):
+            table.add_column(col)
+        for r in rows:
+            table.add_row(escape(str(r.seed if r.scenario is None else r.scenario)), str(r.steps),
+                          f"{r.episode_return:.1f}", "[red]yes[/]" if r.collided else "no",
+                          str(r.interventions), escape(r.trace or "-"))
+        out.print(table)
+    raise typer.Exit(1 if any(r.collided for r in rows) else 0)
+
+
+@app.command()
+def audit(
+    traces: Annotated[list[Path], typer.Argument(help="Parquet trace file(s).")],
+    spec: Annotated[str | None, typer.Option(help="Cage spec to audit against (default: the one in the trace).")] = None,
+    json_out: Annotated[bool, typer.Option("--json", help="Print the audit as JSON.")] = False,
+    max_reported: Annotated[int, typer.Option(help="Violations listed per check and trace.", min=0)] = 20,
+) -> None:
+    """Check traces against the cage invariants, recomputing from the raw state."""
+    from cageverify import spec as specmod
+    from cageverify.audit import audit as run_audit
+
+    try:
+        cages = specmod.resolve(spec) if spec is not None else None
+        reports = [run_audit(t, cages, max_reported=max_reported) for t in traces]
+    except InputError as e:
+        _fail(e)
+    if json_out:
+        print(json.dumps([r.to_json() for r in reports], indent=2, default=str))
+    else:
+        for r in reports:
+            s = r.summary
+            verdict = "[green]clean[/]" if r.clean else f"[bold red]{sum(r.counts.values())} violations[/]"
+            out.print(f"{escape(r.path)}: {r.rows} steps, {verdict}")
+            if not r.clean:
+                table = Table(show_edge=False)
+                for col in ("check", "step", "t [s]", "values"):
+                    table.add_column(col)
+                for v in r.violations:
+                    table.add_row(v.check, str(v.step), f"{v.t_s:.2f}",
+                                  ", ".join(f"{k}={x:.6g}" for k, x in v.values.items()))
+                out.print(table)
+                out.print("  counts: " + ", ".join(f"{k} {n}" for k, n in r.counts.items() if n), markup=False)
+            out.print(f"  min gap {s['min_gap_m']:.2f} m, mean gap {s['mean_gap_m']:.2f} m, "
+                      f"max v_rel {s['max_v_rel_mps']:.2f} m/s, min TH {s['min_th_s']:.3f} s, "
+                      f"mean TH {s['mean_th_s']:.3f} s, min TTC {s['min_ttc_s']:.2f} s, "
+                      f"collisions {s['collisions']}, interventions {s['interventions']}", markup=False)
+            for cage, levels in s["time_in_level"].items():
+                out.print(f"  {cage} time in level: " + ", ".join(f"{k} {v:.1%}" for k, v in levels.items()),
+                          markup=False)
+    raise typer.Exit(0 if all(r.clean for r in reports) else 1)
+
+
 @app.command("check-ledger")
 def check_ledger(
     directory: Annotated[Path, typer.Argument(help="A ledger folder, e.g. proofs/kuutti2021.")],

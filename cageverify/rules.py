@@ -103,6 +103,16 @@ def segment_brake(ops: Ops[V, B], cage: Cage, metric: MetricValue[V, B], *,
     return ops.where(metric.infinite, ops.const(cage.above), brake)
 
 
+def segment_index(ops: Ops[V, B], cage: Cage, metric: MetricValue[V, B]) -> V:
+    """Which segment :func:`segment_brake` uses: i for (upto[i-1], upto[i]], and
+    ``len(segments)`` past the last bound or at +inf (the cage's risk level)."""
+    one, zero = ops.const(ONE), ops.const(ZERO)
+    index = zero
+    for seg in cage.segments:
+        index = ops.add(index, ops.where(ops.lt(ops.const(seg.upto), metric.value), one, zero))
+    return ops.where(metric.infinite, ops.const(Fraction(len(cage.segments))), index)
+
+
 def cage_brake(ops: Ops[V, B], cage: Cage, metric: MetricValue[V, B], fault: B | None = None) -> V:
     """A cage's demand; full braking on a fault (the cage fails safe)."""
     brake = segment_brake(ops, cage, metric)
@@ -160,5 +170,5 @@ def evaluate(ops: Ops[V, B], spec: CageSpec, gap_m: V, v_host_mps: V, v_lead_mps
 
 __all__ = [
     "Arbitration", "Evaluation", "MetricValue", "arbitrate", "cage_brake", "evaluate",
-    "input_fault", "metrics", "segment_brake",
+    "input_fault", "metrics", "segment_brake", "segment_index",
 ]

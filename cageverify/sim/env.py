@@ -28,7 +28,7 @@ intervention and fault flags in ``info``.
 
 from __future__ import annotations
 
-from typing import Any, ClassVar, SupportsFloat
+from typing import Any, SupportsFloat
 
 import gymnasium as gym
 import numpy as np
@@ -42,7 +42,7 @@ from cageverify.spec import resolve as resolve_spec
 
 
 class FollowingEnv(gym.Env[np.ndarray, np.ndarray]):
-    metadata: ClassVar[dict[str, Any]] = {"render_modes": [], "render_fps": 25}
+    metadata = {"render_modes": [], "render_fps": 25}  # noqa: RUF012  (gymnasium declares it so)
 
     def __init__(self, config: SimConfig | None = None, spec: CageSpec | None = None) -> None:
         # the spec here is only what the info reports as cage demands; no cage is applied
