@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import logging
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated, NoReturn
 
@@ -152,7 +153,9 @@ def simulate(
     from cageverify.sim.policies import IDMPolicy, RandomPolicy
     from cageverify.sim.rollout import as_json, rollout
 
-    policies = {"idm": lambda: IDMPolicy(), "random": lambda: RandomPolicy(seed)}
+    from cageverify.sim.policies import Policy
+
+    policies: dict[str, Callable[[], Policy]] = {"idm": lambda: IDMPolicy(), "random": lambda: RandomPolicy(seed)}
     if policy not in policies:
         _fail(InputError(None, "--policy", f"unknown policy {policy!r} (allowed: {', '.join(policies)})"))
     try:

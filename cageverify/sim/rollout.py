@@ -64,7 +64,7 @@ def rollout(policy: Policy, *, seeds: Sequence[int] | None = None, scenarios: Se
     if seeds is not None:
         obs = env.reset(list(seeds))
     else:
-        obs = env.reset([None] * n, scenarios=list(scenarios or []))
+        obs = env.reset(None, scenarios=list(scenarios or []))
     pname, psha = policy_fingerprint(policy)
     names = [c.name for c in spec.cages]
     writers: list[TraceWriter | None] = [None] * n
@@ -90,7 +90,7 @@ def rollout(policy: Policy, *, seeds: Sequence[int] | None = None, scenarios: Se
     start = np.zeros(n, dtype=np.int64)  # first buffered step of each episode
     returns = np.zeros(n)
     interventions = np.zeros(n, dtype=np.int64)
-    k = 0
+    k: int = 0
     total = int(env.limit.max())
     try:
         while not env.done.all():
@@ -99,7 +99,7 @@ def rollout(policy: Policy, *, seeds: Sequence[int] | None = None, scenarios: Se
             returns += reward
             interventions += info["intervened"] & running
             if trace_dir is not None:
-                j = k % CHUNK
+                j = int(k % CHUNK)
                 row = {
                     "step": info["step"], "t_s": info["step"] * env.dt,
                     "gap_m": info["pre:gap_m"], "v_host_mps": info["pre:v_host_mps"],
@@ -114,11 +114,11 @@ def rollout(policy: Policy, *, seeds: Sequence[int] | None = None, scenarios: Se
                     buf[c][:, j] = arr
                 finished = running & env.done
                 if j == CHUNK - 1 or finished.any():
-                    for i in np.flatnonzero(running & (finished | (j == CHUNK - 1))):
-                        _flush(writers[i], buf, i, int(start[i]), k)
-                        start[i] = k + 1
-                    for i in np.flatnonzero(finished):
-                        _close(writers[i], env, i)
+                    for e in np.flatnonzero(running & (finished | (j == CHUNK - 1))).tolist():
+                        _flush(writers[e], buf, e, int(start[e]), k)
+                        start[e] = k + 1
+                    for e in np.flatnonzero(finished).tolist():
+                        _close(writers[e], env, e)
             k += 1
             if progress is not None:
                 progress(k, total)
