@@ -47,7 +47,7 @@ from cageverify import rules, runtime
 from cageverify.errors import InputError
 from cageverify.ops import NumpyOps
 from cageverify.sim.dynamics import VehicleParams
-from cageverify.spec import CageSpec, SpecError, loads
+from cageverify.spec import CageSpec, Metric, SpecError, loads
 from cageverify.trace import BOOL_COLUMNS, FLOAT_COLUMNS, STATE_COLUMNS, read_meta
 
 KIN_TOL = 1e-6
@@ -318,9 +318,14 @@ def _transitions(spec: CageSpec, veh: VehicleParams, dt: float, a: dict[str, np.
 
 
 def _close(x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    both_inf = np.isinf(x) & np.isinf(y) & (np.sign(x) == np.sign(y))
-    with np.errstate(invalid="ignore"):
-        return both_inf | (np.abs(x - y) <= LOG_RTOL * np.maximum(np.abs(y), 1.0))
+    """Equal, or within LOG_RTOL (relative, absolute below 1); infinities equal by sign."""
+    same = x == y  # the common case, and it covers equal infinities
+    rest = np.flatnonzero(~same)
+    if rest.size:
+        xr, yr = x[rest], y[rest]
+        with np.errstate(invalid="ignore"):
+            same[rest] = np.abs(xr - yr) <= LOG_RTOL * np.maximum(np.abs(yr), 1.0)
+    return same
 
 
 def _accumulate(acc: _Acc, spec: CageSpec, cols: dict[str, np.ndarray], res: runtime.Result) -> None:
@@ -343,7 +348,9 @@ def _accumulate(acc: _Acc, spec: CageSpec, cols: dict[str, np.ndarray], res: run
     acc.faults += int(res.fault.sum())
     acc.collision |= bool((cols["collision"] | (gap <= 0)).any())
     ops = NumpyOps()
-    ms = rules.metrics(ops, cols["gap_m"], cols["v_host_mps"], cols["v_lead_mps"])
+    # the metrics as the runtime computed them (+inf where infinite)
+    ms = {Metric.TIME_HEADWAY: rules.MetricValue(th, np.isposinf(th)),
+          Metric.TIME_TO_COLLISION: rules.MetricValue(ttc, np.isposinf(ttc))}
     with np.errstate(all="ignore"):
         for c in spec.cages:
             level = np.asarray(rules.segment_index(ops, c, ms[c.metric]), dtype=np.int64)

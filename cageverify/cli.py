@@ -150,10 +150,8 @@ def simulate(
     """Drive a policy in the vehicle-following simulator, optionally recording traces."""
     from cageverify import spec as specmod
     from cageverify.sim import scenario as scenmod
-    from cageverify.sim.policies import IDMPolicy, RandomPolicy
+    from cageverify.sim.policies import IDMPolicy, Policy, RandomPolicy
     from cageverify.sim.rollout import as_json, rollout
-
-    from cageverify.sim.policies import Policy
 
     policies: dict[str, Callable[[], Policy]] = {"idm": lambda: IDMPolicy(), "random": lambda: RandomPolicy(seed)}
     if policy not in policies:

@@ -153,6 +153,9 @@ def _kernel_for(spec: CageSpec) -> Any:
 
 
 def _evaluate_compiled(spec: CageSpec, flat: list[np.ndarray], shape: tuple[int, ...]) -> Result:
+    # numba compiles a separate specialisation for read-only arrays (e.g. zero-copy
+    # Arrow columns); a copy is cheaper than that compilation
+    flat = [x if x.flags.writeable else x.copy() for x in flat]
     n = flat[0].size
     names = [c.name for c in spec.cages]
     floats = [np.empty(n) for _ in range(2 + len(names) + 4)]

@@ -63,7 +63,7 @@ class TraceWriter:
     """Stream rows (in column batches) to a Parquet trace; atomic on close."""
 
     def __init__(self, path: str | Path, cage_names: list[str], meta: Mapping[str, Any],
-                 row_group_rows: int = 65536) -> None:
+                 row_group_rows: int = 1 << 18) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.schema = schema(cage_names)
@@ -72,7 +72,8 @@ class TraceWriter:
         fd, tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".tmp", dir=self.path.parent)
         os.close(fd)
         self._tmp = Path(tmp)
-        self._writer = pq.ParquetWriter(self._tmp, self.schema, compression="zstd")
+        # lz4: decodes ~3x faster than zstd for a ~15 % larger file; audits are read-bound
+        self._writer = pq.ParquetWriter(self._tmp, self.schema, compression="lz4")
         self._buf: dict[str, list[np.ndarray]] = {f.name: [] for f in self.schema}
         self._buffered = 0
         self._rows = row_group_rows

@@ -43,8 +43,7 @@ class RewardParams:
 
 #: the kernel's outputs, in order
 OUTPUTS = ("gap_m", "v_host_mps", "a_host_mps2", "v_lead_mps", "a_lead_mps2",
-           "th_s", "ttc_s", "throttle", "brake", "intervened", "fault", "collision", "reward",
-           "obs_th_s", "obs_v", "obs_a", "obs_vrel")
+           "th_s", "ttc_s", "throttle", "brake", "intervened", "fault", "collision", "reward")
 #: observation box of v [m/s], v_dot [m/s^2], v_rel = v_host - v_lead [m/s] (TH: [0, th_cap_s])
 OBS_BOX = ((0, 80), (-15, 15), (-80, 80))
 
@@ -59,7 +58,7 @@ def closed_loop(ops: Ops[Any, Any], spec: CageSpec, params: VehicleParams, rewar
 
     ``th_s``/``ttc_s``, the cage brakes and the pedals are those of the
     *pre-step* state (what the cage saw when it decided); the state fields are
-    the post-step state; ``obs_th_s`` is the capped post-step headway.
+    the post-step state.
     """
     c = ops.const
     zero, one = c(Fraction(0)), c(Fraction(1))
@@ -97,18 +96,14 @@ def closed_loop(ops: Ops[Any, Any], spec: CageSpec, params: VehicleParams, rewar
         "a_lead_mps2": ops.div(ops.sub(nxt.v_lead_mps, v_lead), c(params.dt_s)),
         "th_s": ops.where(th.infinite, inf, th.value), "ttc_s": ops.where(ttc.infinite, inf, ttc.value),
         "throttle": throttle, "brake": brake, "intervened": intervened, "fault": ev.fault,
-        "collision": collision, "reward": r, "obs_th_s": th_next,
-        # observation [v, v_dot, v_rel, TH] after the step, clipped to the observation box
-        "obs_v": _clip(ops, nxt.v_host_mps, OBS_BOX[0]),
-        "obs_a": _clip(ops, nxt.a_host_mps2, OBS_BOX[1]),
-        "obs_vrel": _clip(ops, ops.sub(nxt.v_host_mps, nxt.v_lead_mps), OBS_BOX[2]),
+        "collision": collision, "reward": r,
     }
     for cage in spec.cages:
         out[f"cage:{cage.name}"] = ev.cage_brakes[cage.name]
     return out
 
 
-def _clip(ops: Ops[Any, Any], x: Any, box: tuple[int, int]) -> Any:
+def clip_obs(ops: Ops[Any, Any], x: Any, box: tuple[int, int]) -> Any:
     return ops.minimum(ops.maximum(x, ops.const(Fraction(box[0]))), ops.const(Fraction(box[1])))
 
 

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from fractions import Fraction
 from typing import Any
 
 import numpy as np
@@ -23,7 +24,7 @@ from cageverify import kernel, rules
 from cageverify.ops import NumpyOps
 from cageverify.sim.dynamics import VehicleParams
 from cageverify.sim.lead import LeadParams, NaturalisticLead
-from cageverify.sim.loop import RewardParams, closed_loop, output_names
+from cageverify.sim.loop import OBS_BOX, RewardParams, clip_obs, closed_loop, output_names
 from cageverify.sim.scenario import Scenario
 from cageverify.spec import CageSpec, Metric
 from cageverify.spec import resolve as resolve_spec
@@ -94,14 +95,35 @@ class _LeadBank:
         return a, e
 
 
+_STATE = ("gap_m", "v_host_mps", "a_host_mps2", "v_lead_mps")
+
+
+def _masked_step(ops: Any, spec: CageSpec, cfg: SimConfig, *xs: Any) -> list[Any]:
+    """The closed-loop step, with finished episodes (``running`` <= 0.5) frozen:
+    their state is returned unchanged and their reward is 0. Outputs: every
+    :func:`output_names` field, then the four observation components."""
+    gap, v, a, v_lead, act, desired, emergency, mu, cage_on, running = xs
+    out = closed_loop(ops, spec, cfg.vehicle, cfg.reward, gap, v, a, v_lead, act, desired, emergency,
+                      mu, cage_on, lead=cfg.lead)
+    live = ops.lt(ops.const(Fraction(1, 2)), running)
+    for k, old in zip(_STATE, (gap, v, a, v_lead), strict=True):
+        out[k] = ops.where(live, out[k], old)
+    out["reward"] = ops.where(live, out["reward"], ops.const(Fraction(0)))
+    out["collision"] = ops.and_(live, out["collision"])
+    # observation of the (masked) post-step state
+    ms = rules.metrics(ops, out["gap_m"], out["v_host_mps"], out["v_lead_mps"])[Metric.TIME_HEADWAY]
+    cap = ops.const(cfg.reward.th_cap_s)
+    obs_th = ops.where(ms.infinite, cap, ops.minimum(ms.value, cap))
+    obs = [clip_obs(ops, out["v_host_mps"], OBS_BOX[0]), clip_obs(ops, out["a_host_mps2"], OBS_BOX[1]),
+           clip_obs(ops, ops.sub(out["v_host_mps"], out["v_lead_mps"]), OBS_BOX[2]), obs_th]
+    return [*(out[k] for k in output_names(spec)), *obs]
+
+
 def _compiled_step(spec: CageSpec, cfg: SimConfig) -> Any:
     def traced(ops: Any, *xs: Any) -> list[Any]:
-        gap, v, a, v_lead, act, desired, emergency, mu, cage_on = xs
-        out = closed_loop(ops, spec, cfg.vehicle, cfg.reward, gap, v, a, v_lead, act, desired, emergency,
-                          mu, cage_on, lead=cfg.lead)
-        return [out[k] for k in output_names(spec)]
+        return _masked_step(ops, spec, cfg, *xs)
 
-    ops, outs = kernel.trace(traced, 9)
+    ops, outs = kernel.trace(traced, 10)
     return kernel.compile_source(kernel.generate_source(ops, outs))
 
 
@@ -192,39 +214,35 @@ class VectorFollowing:
         act = np.asarray(actions, dtype=np.float64).reshape(self.n)
         running = ~self.done
         desired, emergency = self._leads.next(running)
-        pre = {"gap_m": self.gap.copy(), "v_host_mps": self.v.copy(), "v_lead_mps": self.v_lead.copy(),
-               "a_host_mps2": self.a.copy()}
+        run_f = running.astype(np.float64)
         out = {k: np.empty(self.n, dtype=bool if k in self._bool_outputs else np.float64) for k in self.names}
+        obs = np.empty((self.n, 4), dtype=np.float32)
         if self._kernel is not None:
             self._kernel(self.gap, self.v, self.a, self.v_lead, act, desired, emergency, self.mu, self.cage_on,
-                         *[out[k] for k in self.names])
+                         run_f, *[out[k] for k in self.names], obs[:, 0], obs[:, 1], obs[:, 2], obs[:, 3])
         else:
             with np.errstate(all="ignore"):
-                res = closed_loop(NumpyOps(), self.spec, self.cfg.vehicle, self.cfg.reward, self.gap, self.v,
-                                  self.a, self.v_lead, act, desired, emergency, self.mu, self.cage_on,
-                                  lead=self.cfg.lead)
-            for k in self.names:
-                out[k][...] = res[k]
-        # frozen episodes keep their state
-        for name, arr in (("gap_m", self.gap), ("v_host_mps", self.v), ("a_host_mps2", self.a),
-                          ("v_lead_mps", self.v_lead)):
-            np.copyto(arr, out[name], where=running)
+                res = _masked_step(NumpyOps(), self.spec, self.cfg, self.gap, self.v, self.a, self.v_lead, act,
+                                   desired, emergency, self.mu, self.cage_on, run_f)
+            for k, x in zip(self.names, res, strict=False):
+                out[k][...] = x
+            for j, x in enumerate(res[len(self.names):]):
+                obs[:, j] = x
+        # the pre-step state goes to info; the (masked) post-step state becomes the state
+        info = out
+        info["pre:gap_m"], info["pre:v_host_mps"] = self.gap, self.v
+        info["pre:a_host_mps2"], info["pre:v_lead_mps"] = self.a, self.v_lead
+        self.gap, self.v, self.a, self.v_lead = out["gap_m"], out["v_host_mps"], out["a_host_mps2"], out["v_lead_mps"]
         self.t += running
-        reward = np.where(running, out["reward"], 0.0)
+        reward = out["reward"]
         terminated = running & out["collision"]
         truncated = running & ~terminated & (self.t >= self.limit)
         self.collided |= terminated
         self.done |= terminated | truncated
-        info = out
-        info.update({f"pre:{k}": v for k, v in pre.items()})
         info["action"] = act
         info["running"] = running
         info["step"] = self.t - running
-        info["mu"] = self.mu.copy()
+        info["mu"] = self.mu
         info["cage_enabled"] = self.cage_on > 0.5
         self.last = info
-        obs = np.empty((self.n, 4), dtype=np.float32)
-        obs[:, 0], obs[:, 1], obs[:, 2], obs[:, 3] = out["obs_v"], out["obs_a"], out["obs_vrel"], out["obs_th_s"]
-        if not running.all():
-            np.copyto(obs, self.observe(), where=~running[:, None])
         return obs, reward, terminated, truncated, info
