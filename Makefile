@@ -37,6 +37,8 @@ mutation-fast: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python bench/bench_prove.py
 	$(BIN)/python bench/bench_arbitration.py
+	$(BIN)/python bench/bench_env.py
+	$(BIN)/python bench/bench_audit.py
 
 ledger: $(STAMP)
 	$(BIN)/cageverify prove --ledger proofs/kuutti2021 > /dev/null; rc=$$?; [ $$rc -le 1 ] || exit $$rc

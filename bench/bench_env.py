@@ -34,11 +34,11 @@ def main() -> None:
     env = VectorFollowing(args.n)
     rates = []
     for r in range(args.repeat):
-        obs = env.reset(seeds=1000 * r)
+        env.reset(seeds=1000 * r)
         act = np.zeros(args.n)
         t = time.perf_counter()
         for _ in range(args.steps):
-            obs, *_ = env.step(act)
+            env.step(act)
         rates.append(args.n * args.steps / (time.perf_counter() - t))
     batched = statistics.median(rates)
 
