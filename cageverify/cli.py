@@ -224,6 +224,49 @@ def audit(
     raise typer.Exit(0 if all(r.clean for r in reports) else 1)
 
 
+@app.command()
+def train(
+    config: Annotated[Path, typer.Argument(help="Training config TOML (training/*.toml).")],
+    seed: Annotated[int | None, typer.Option(help="Override the config's seed.")] = None,
+    out_dir: Annotated[Path | None, typer.Option("--out", "-o", help="Run folder (default runs/<env>__<name>__<seed>__<time>).")] = None,
+    resume: Annotated[bool, typer.Option("--resume", help="Continue from the run folder's last checkpoint.")] = False,
+    episodes: Annotated[int | None, typer.Option(help="Override the episode budget.", min=1)] = None,
+    episode_steps: Annotated[int | None, typer.Option(help="Override the episode length (steps).", min=1)] = None,
+    json_out: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
+) -> None:
+    """Train a DDPG policy with the safety cage as weak supervision (the paper's method)."""
+    import time as _time
+
+    from rich.progress import Progress
+
+    from cageverify.train import config as cfgmod
+    from cageverify.train.trainer import main as train_main
+
+    try:
+        cfg = cfgmod.load(config, seed=seed, episodes=episodes, episode_steps=episode_steps)
+        from cageverify import spec as specmod
+
+        specmod.resolve(cfg.spec)
+    except InputError as e:
+        _fail(e)
+    if out_dir is None:
+        if resume:
+            _fail(InputError(None, "--out", "--resume needs the run folder to continue"))
+        out_dir = Path("runs") / f"VehicleFollowing__{cfg.name}__{cfg.seed}__{int(_time.time())}"
+    with Progress(console=err, transient=True, disable=json_out) as prog:
+        task = prog.add_task(f"training {cfg.name}", total=cfg.episodes)
+        result = train_main(cfg, out_dir, resume=resume,
+                            progress=lambda k, n: prog.update(task, completed=k, total=n))
+    doc = {"out": str(result.out_dir), "episodes": result.episodes, "env_steps": result.env_steps,
+           "updates": result.updates, "collisions": result.collisions, "wall_s": round(result.wall_s, 2)}
+    if json_out:
+        print(json.dumps(doc, indent=2))
+    else:
+        out.print(f"trained {cfg.name} (seed {cfg.seed}): {result.episodes} episodes, {result.env_steps:,} env steps, "
+                  f"{result.updates:,} updates, {result.collisions} collisions, {result.wall_s:.1f} s -> "
+                  f"{result.out_dir}/policy", highlight=False, markup=False)
+
+
 @app.command("check-ledger")
 def check_ledger(
     directory: Annotated[Path, typer.Argument(help="A ledger folder, e.g. proofs/kuutti2021.")],

@@ -43,7 +43,7 @@ class RewardParams:
 
 #: the kernel's outputs, in order
 OUTPUTS = ("gap_m", "v_host_mps", "a_host_mps2", "v_lead_mps", "a_lead_mps2",
-           "th_s", "ttc_s", "throttle", "brake", "intervened", "fault", "collision", "reward")
+           "th_s", "ttc_s", "throttle", "brake", "intervened", "breach", "fault", "collision", "reward")
 #: observation box of v [m/s], v_dot [m/s^2], v_rel = v_host - v_lead [m/s] (TH: [0, th_cap_s])
 OBS_BOX = ((0, 80), (-15, 15), (-80, 80))
 
@@ -95,7 +95,9 @@ def closed_loop(ops: Ops[Any, Any], spec: CageSpec, params: VehicleParams, rewar
         # the lead acceleration actually applied: (8) of the dynamics, recovered from the speeds
         "a_lead_mps2": ops.div(ops.sub(nxt.v_lead_mps, v_lead), c(params.dt_s)),
         "th_s": ops.where(th.infinite, inf, th.value), "ttc_s": ops.where(ttc.infinite, inf, ttc.value),
-        "throttle": throttle, "brake": brake, "intervened": intervened, "fault": ev.fault,
+        "throttle": throttle, "brake": brake, "intervened": intervened,
+        # the cage would override the policy here (intervened = breach while the cage is on)
+        "breach": arb.intervened, "fault": ev.fault,
         "collision": collision, "reward": r,
     }
     for cage in spec.cages:

@@ -65,6 +65,9 @@ def rollout(policy: Policy, *, seeds: Sequence[int] | None = None, scenarios: Se
         obs = env.reset(list(seeds))
     else:
         obs = env.reset(None, scenarios=list(scenarios or []))
+    reset = getattr(policy, "reset", None)
+    if callable(reset):
+        reset()  # stateful policies (observation windows) start new episodes
     pname, psha = policy_fingerprint(policy)
     names = [c.name for c in spec.cages]
     writers: list[TraceWriter | None] = [None] * n

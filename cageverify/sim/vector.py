@@ -149,7 +149,7 @@ class VectorFollowing:
         self.done = np.ones(num_envs, dtype=bool)
         self.collided = np.zeros(num_envs, dtype=bool)
         self._leads = _LeadBank(num_envs, self.dt, self.cfg.lead)
-        self._bool_outputs = {"intervened", "fault", "collision"}
+        self._bool_outputs = {"intervened", "breach", "fault", "collision"}
         self.last: dict[str, np.ndarray] = {}
 
     # ------------------------------------------------------------ reset

@@ -1,0 +1,148 @@
+"""Exported policies: weights that load without executing code, a card, and ONNX.
+
+A policy folder holds
+
+* ``policy.pt``: the actor's ``state_dict``, loaded with ``torch.load(weights_only=True)``
+  (no pickled code runs);
+* ``policy.json``: the card: architecture, observation order, units and scaling,
+  action convention, window length, and the SHA-256 of the weights, of the
+  training config and of the cage spec used in training;
+* ``policy.onnx``: the same actor for external tools (input ``obs`` of shape
+  (batch, window, 4), output ``action`` (batch, window); the last column is the action).
+
+:func:`load_policy` refuses a folder whose card does not match its weights.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import warnings
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from cageverify import __version__
+from cageverify.errors import InputError
+from cageverify.io import atomic_write_bytes, atomic_write_text
+from cageverify.train.config import TrainConfig
+from cageverify.train.nets import OBS_SCALE, Actor
+
+CARD_VERSION = 1
+OBSERVATION = [
+    {"name": "v_host_mps", "unit": "m/s", "meaning": "host speed"},
+    {"name": "a_host_mps2", "unit": "m/s^2", "meaning": "host acceleration"},
+    {"name": "v_rel_mps", "unit": "m/s", "meaning": "v_host - v_lead (closing speed)"},
+    {"name": "th_s", "unit": "s", "meaning": "time headway gap / v_host, capped at 10 s"},
+]
+
+
+class PolicyError(InputError):
+    """A policy folder that cannot be loaded, or whose card does not match."""
+
+
+def sha256_bytes(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def config_sha256(cfg: TrainConfig) -> str:
+    return sha256_bytes(json.dumps(cfg.to_json(), sort_keys=True).encode())
+
+
+def export_policy(actor: Actor, cfg: TrainConfig, spec_sha256: str, out_dir: str | Path, *,
+                  onnx: bool = True) -> Path:
+    out = Path(out_dir)
+    buf = io.BytesIO()
+    torch.save({k: v.detach().clone() for k, v in actor.state_dict().items()}, buf)
+    weights = buf.getvalue()
+    atomic_write_bytes(out / "policy.pt", weights)
+    card = {
+        "card_version": CARD_VERSION, "cageverify": __version__, "name": cfg.name,
+        "architecture": cfg.architecture, "hidden": cfg.hidden, "lstm_units": cfg.lstm_units,
+        "window": cfg.window, "observation": OBSERVATION, "observation_scale": list(OBS_SCALE),
+        "action": "one value in [-1, 1]: positive gas pedal, negative brake pedal (tanh output)",
+        "weights_sha256": sha256_bytes(weights), "config_sha256": config_sha256(cfg),
+        "spec_sha256": spec_sha256 if cfg.cage else None, "config": cfg.to_json(),
+    }
+    if onnx:
+        onnx_path = out / "policy.onnx"
+        tmp = out / ".policy.onnx.tmp"
+        actor.eval()
+        with warnings.catch_warnings():
+            # the legacy exporter warns about LSTM batch sizes; the initial state is zero
+            # inside the graph, so any batch size runs (tests cross-check onnxruntime)
+            warnings.simplefilter("ignore")
+            torch.onnx.export(actor, (torch.zeros(1, cfg.window, 4),), str(tmp), dynamo=False,
+                              input_names=["obs"], output_names=["action"], dynamic_axes={"obs": {0: "batch"}})
+        tmp.replace(onnx_path)
+        card["onnx_sha256"] = sha256_bytes(onnx_path.read_bytes())
+    atomic_write_text(out / "policy.json", json.dumps(card, indent=2) + "\n")
+    return out
+
+
+class LoadedPolicy:
+    """A trained actor as a batched policy: obs (N, 4) -> actions (N,).
+
+    It keeps the window of the last observations of each of the N episodes;
+    call :meth:`reset` at the start of a batch of episodes.
+    """
+
+    def __init__(self, actor: Actor, card: dict[str, Any]) -> None:
+        self.actor = actor.eval()
+        self.card = card
+        self.window_len = int(card["window"])
+        self._window: np.ndarray | None = None
+
+    def fingerprint(self) -> str:
+        return str(self.card["weights_sha256"])
+
+    def reset(self) -> None:
+        """Forget the observation windows: the next call starts new episodes."""
+        self._window = None
+
+    @torch.no_grad()
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        obs = np.asarray(obs, dtype=np.float32).reshape(-1, 4)
+        if self._window is None or self._window.shape[0] != obs.shape[0]:
+            self._window = np.repeat(obs[:, None, :], self.window_len, axis=1)
+        else:
+            self._window[:, :-1] = self._window[:, 1:]
+            self._window[:, -1] = obs
+        return self.actor(torch.from_numpy(self._window)).numpy()[:, -1].astype(np.float64)
+
+
+def load_policy(path: str | Path) -> LoadedPolicy:
+    """Load a policy folder (or its policy.json), checking the card against the weights."""
+    p = Path(path)
+    folder = p.parent if p.suffix == ".json" else p
+    card_path = folder / "policy.json"
+    try:
+        card = json.loads(card_path.read_text(encoding="utf-8"))
+    except OSError as err:
+        raise PolicyError(card_path, None, f"cannot read the policy card: {err.strerror or err}") from None
+    except ValueError as err:
+        raise PolicyError(card_path, None, f"not valid JSON: {err}") from None
+    for key in ("architecture", "hidden", "lstm_units", "window", "weights_sha256", "observation_scale"):
+        if key not in card:
+            raise PolicyError(card_path, key, "missing from the policy card")
+    if card.get("card_version") != CARD_VERSION:
+        raise PolicyError(card_path, "card_version", f"unsupported version {card.get('card_version')!r}")
+    if list(card["observation_scale"]) != list(OBS_SCALE):
+        raise PolicyError(card_path, "observation_scale", "does not match this cageverify's observation scaling")
+    weights_path = folder / "policy.pt"
+    try:
+        data = weights_path.read_bytes()
+    except OSError as err:
+        raise PolicyError(weights_path, None, f"cannot read the weights: {err.strerror or err}") from None
+    if sha256_bytes(data) != card["weights_sha256"]:
+        raise PolicyError(weights_path, None, "weights do not match the card's weights_sha256")
+    actor = Actor(card["architecture"], int(card["hidden"]), int(card["lstm_units"]))
+    try:
+        state = torch.load(io.BytesIO(data), weights_only=True)
+        actor.load_state_dict(state)
+    except Exception as err:
+        raise PolicyError(weights_path, None, f"weights do not fit the card's architecture ({err})") from None
+    return LoadedPolicy(actor, card)
