@@ -115,7 +115,9 @@ def _spec_for(path: Path, meta: dict[str, Any], spec: CageSpec | None) -> CageSp
     if spec is not None:
         return spec
     s = meta.get("spec") or {}
-    text = s.get("toml") if isinstance(s, dict) else None
+    if not isinstance(s, dict):
+        raise TraceError(path, "metadata.spec", "must be a JSON object")
+    text = s.get("toml")
     if not isinstance(text, str):
         raise TraceError(path, "metadata.spec.toml", "the trace carries no spec: pass --spec")
     if hashlib.sha256(text.encode()).hexdigest() != s.get("sha256"):
@@ -130,9 +132,11 @@ def _vehicle(path: Path, meta: dict[str, Any]) -> VehicleParams:
     raw = meta.get("vehicle")
     if raw is None:
         return VehicleParams()
+    if not isinstance(raw, dict):
+        raise TraceError(path, "metadata.vehicle", "must be a JSON object of parameters")
     try:
         return VehicleParams(**{k: Fraction(v) for k, v in raw.items()})
-    except (TypeError, ValueError, ZeroDivisionError) as err:
+    except (TypeError, ValueError, ZeroDivisionError, OverflowError) as err:
         raise TraceError(path, "metadata.vehicle", f"bad vehicle parameters ({_short(err)})") from None
 
 
@@ -181,12 +185,14 @@ def audit(path: str | Path, spec: CageSpec | None = None, *, chunk_rows: int = 1
         meta = read_meta(path)
     except (ValueError, pa.ArrowException) as err:
         raise TraceError(path, "metadata", f"unreadable cageverify metadata ({_short(err)})") from None
+    if not isinstance(meta, dict):
+        raise TraceError(path, "metadata", "the cageverify metadata must be a JSON object")
     cages = _spec_for(path, meta, spec)
     cage_cols = [f"cage_{c.name}" for c in cages.cages]
     _check_schema(path, pf, cage_cols)
     dt = meta.get("dt_s")
-    if not isinstance(dt, int | float) or not dt > 0:
-        raise TraceError(path, "metadata.dt_s", "missing or not a positive number")
+    if isinstance(dt, bool) or not isinstance(dt, int | float) or not math.isfinite(dt) or not dt > 0:
+        raise TraceError(path, "metadata.dt_s", "missing or not a positive finite number")
     dt = float(dt)
     veh = _vehicle(path, meta)
     report = AuditReport(str(path))
@@ -204,14 +210,24 @@ def audit(path: str | Path, spec: CageSpec | None = None, *, chunk_rows: int = 1
     except (pa.ArrowException, OSError) as err:
         raise TraceError(path, None, f"corrupt or truncated Parquet data near row {row0} ({_short(err)})") from None
     final = meta.get("final_state")
-    if prev is not None and isinstance(final, dict) and {"gap_m", "v_host_mps", "v_lead_mps",
-                                                          "a_host_mps2"} <= set(final):
+    if final is not None and not isinstance(final, dict):
+        raise TraceError(path, "metadata.final_state", "must be a JSON object")
+    keys = ("gap_m", "v_host_mps", "v_lead_mps", "a_host_mps2")
+    if prev is not None and final is not None and set(keys) <= set(final):
         # the transition out of the last row, into the state after the last step
-        last_step = int(prev["step"][0]) + 1
-        tail = {k: np.array([float(final[k])]) for k in ("gap_m", "v_host_mps", "v_lead_mps", "a_host_mps2")}
+        tail: dict[str, np.ndarray] = {}
+        for k in keys:
+            v = final[k]
+            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+                raise TraceError(path, f"metadata.final_state.{k}", f"not a finite number ({v!r})")
+            tail[k] = np.array([float(v)])
         tail["t_s"] = prev["t_s"] + dt
-        tail["step"] = np.array([last_step])
+        tail["step"] = prev["step"] + 1
         _transitions(cages, veh, dt, prev, tail, row0, report, max_reported, with_dt=False)
+        # a collision during the last step that its row's flag does not show
+        _note(report, "collision", (tail["gap_m"] <= 0) & ~prev["collision"], tail, {"gap_m": tail["gap_m"]},
+              max_reported)
+        acc.collision |= bool(tail["gap_m"][0] <= 0)
     report.rows = row0
     report.summary = _summary(acc, cages, dt)
     return report
@@ -280,9 +296,14 @@ def _audit_chunk(path: Path, spec: CageSpec, veh: VehicleParams, dt: float, cols
     # physics within a step: friction limits
     g = float(veh.gravity_mps2)
     mu, a_host, a_lead = cols["mu"], cols["a_host_mps2"], cols["a_lead_mps2"]
-    resist = float(veh.aero_coefficient_per_m) * vh * vh + float(veh.rolling_resistance) * g
-    bad = (a_host < -(mu * g + resist) - KIN_TOL) | (a_host > mu * g + KIN_TOL) | (a_lead < -mu * g - KIN_TOL)
-    _note(report, "kinematics.friction", bad, cols, {"a_host_mps2": a_host, "a_lead_mps2": a_lead, "mu": mu},
+    # the lagged acceleration mixes commands of earlier steps, whose drag was that of an
+    # earlier speed: bound the resistance by the fastest speed seen so far
+    v_seen = np.maximum.accumulate(vh if prev is None else np.concatenate([prev["v_seen"], vh]))
+    v_seen = v_seen if prev is None else v_seen[1:]
+    cols["v_seen"] = v_seen
+    resist = float(veh.aero_coefficient_per_m) * v_seen * v_seen + float(veh.rolling_resistance) * g
+    beyond = (a_host < -(mu * g + resist) - KIN_TOL) | (a_host > mu * g + KIN_TOL) | (a_lead < -mu * g - KIN_TOL)
+    _note(report, "kinematics.friction", beyond, cols, {"a_host_mps2": a_host, "a_lead_mps2": a_lead, "mu": mu},
           max_reported)
     _note(report, "collision", cols["collision"] | (gap <= 0), cols, {"gap_m": gap}, max_reported)
 

@@ -32,9 +32,24 @@ SpecArg = Annotated[str | None, typer.Argument(
 _VERDICT_STYLE = {"proved": "green", "refuted": "bold red", "unknown": "yellow", "error": "bold magenta"}
 
 
+def _printable(text: str) -> str:
+    """One line, whatever the input held: control characters are shown escaped."""
+    return "".join(c if c.isprintable() else repr(c)[1:-1] for c in text)
+
+
 def _fail(e: InputError) -> NoReturn:
-    err.print(f"[red]error:[/red] {escape(e.line())}", highlight=False, soft_wrap=True)
+    err.print(f"error: {_printable(e.line())}", highlight=False, soft_wrap=True, markup=False, emoji=False)
     raise typer.Exit(2)
+
+
+def _writable_dir(path: Path | None, option: str) -> None:
+    """Fail with exit 2 unless ``path`` is (or can be made) a folder."""
+    if path is None:
+        return
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        _fail(InputError(path, option, f"cannot use as an output folder: {e.strerror or e}"))
 
 
 @app.callback()
@@ -63,6 +78,8 @@ def prove(
         cages = specmod.resolve(spec)
     except InputError as e:
         _fail(e)
+    _writable_dir(smtlib, "--smtlib")
+    _writable_dir(ledger, "--ledger")
     report = prover.prove(cages, timeout_s=timeout, smtlib_dir=smtlib, cross_check_cvc5=cross_check)
     if ledger is not None:
         prover.write_ledger(prover.strip_cross_check(report), cages, ledger)
@@ -126,7 +143,11 @@ def plot(
         cages = specmod.resolve(spec)
     except InputError as e:
         _fail(e)
-    jumps = plot_spec(cages, output)
+    _writable_dir(output.parent, "--output")
+    try:
+        jumps = plot_spec(cages, output)
+    except OSError as e:
+        _fail(InputError(output, "--output", f"cannot write: {e.strerror or e}"))
     if json_out:
         print(json.dumps({"output": str(output), "jumps": [
             {"cage": c, "at": str(p), "left": str(left), "right": str(right)} for c, p, left, right in jumps]}))

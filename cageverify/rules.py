@@ -133,11 +133,13 @@ def arbitrate(ops: Ops[V, B], cage_brakes: Sequence[V], action: V, fault: B) -> 
         raise ValueError("arbitration needs at least one cage")
     zero, one = ops.const(ZERO), ops.const(ONE)
     a = ops.minimum(ops.maximum(action, ops.neg(one)), one)  # saturate to [-1, 1]
-    b_pi = ops.maximum(ops.neg(a), zero)
+    # "+ 0" turns a -0.0 into +0.0 (IEEE): max(-0.0, 0.0) may return either zero,
+    # and backends differ on which, so pedal values are normalised to +0.0
+    b_pi = ops.add(ops.maximum(ops.neg(a), zero), zero)
     demand = reduce(ops.maximum, cage_brakes)
     intervened = ops.or_(fault, ops.lt(b_pi, demand))
     brake = ops.where(intervened, demand, b_pi)
-    throttle = ops.where(intervened, zero, ops.maximum(a, zero))
+    throttle = ops.where(intervened, zero, ops.add(ops.maximum(a, zero), zero))
     applied = ops.where(intervened, ops.neg(brake), a)
     return Arbitration(demand=demand, throttle=throttle, brake=brake, action=applied,
                        intervened=intervened)

@@ -107,7 +107,33 @@ _DECIMAL = re.compile(r"[+-]?(\d+(\.\d*)?|\.\d+)([eE][+-]?\d+)?")
 _FRACTION = re.compile(r"\s*([+-]?\d+)\s*/\s*([+-]?\d+)\s*")
 
 
+def _kind(raw: object) -> str:
+    """The TOML type of a value, for messages."""
+    if isinstance(raw, _FloatLiteral):
+        return "float"
+    return {bool: "boolean", int: "integer", str: "string", list: "array", dict: "table"}.get(
+        type(raw), type(raw).__name__)
+
+
+#: the runtime computes in float64: a bound or coefficient must survive the conversion
+#: (no overflow to inf, no underflow to 0), or what is proved would not be what runs
+FLOAT64_MAX = Fraction(10) ** 300
+FLOAT64_TINY = Fraction(1, 10**300)
+
+
+def _representable(x: Fraction, source: str, field: str) -> Fraction:
+    if abs(x) > FLOAT64_MAX:
+        raise SpecError(source, field, "number too large (|x| must be at most 1e300, the runtime computes in float64)")
+    if x != 0 and abs(x) < FLOAT64_TINY:
+        raise SpecError(source, field, "number too small (nonzero |x| must be at least 1e-300, the runtime computes in float64)")
+    return x
+
+
 def parse_number(raw: object, source: str, field: str) -> Fraction:
+    return _representable(_parse_number(raw, source, field), source, field)
+
+
+def _parse_number(raw: object, source: str, field: str) -> Fraction:
     """An exact rational from a TOML value, or a :class:`SpecError` naming the field."""
     if isinstance(raw, bool):  # bool is an int subclass: reject before the int branch
         raise SpecError(source, field, f"expected a number, got a boolean ({str(raw).lower()})")
@@ -132,7 +158,7 @@ def parse_number(raw: object, source: str, field: str) -> Fraction:
         if lowered in {"nan", "inf", "infinity"}:
             raise SpecError(source, field, f"non-finite number {raw!r} is not allowed")
         raise SpecError(source, field, f"{raw!r} is not a number (write a decimal or a fraction like \"-5/6\")")
-    raise SpecError(source, field, f"expected a number, got {type(raw).__name__}")
+    raise SpecError(source, field, f"expected a number, got {_kind(raw)}")
 
 
 # ---------------------------------------------------------------- reading
@@ -156,8 +182,8 @@ def _check_keys(table: Mapping[str, Any], allowed: set[str], required: set[str],
 
 
 def _string(raw: object, source: str, field: str) -> str:
-    if not isinstance(raw, str):
-        raise SpecError(source, field, f"expected a string, got {type(raw).__name__}")
+    if not isinstance(raw, str) or isinstance(raw, _FloatLiteral):
+        raise SpecError(source, field, f"expected a string, got {_kind(raw)}")
     if not raw.strip():
         raise SpecError(source, field, "must not be empty")
     return raw
@@ -165,7 +191,7 @@ def _string(raw: object, source: str, field: str) -> str:
 
 def _parse_segment(raw: object, source: str, where: str) -> Segment:
     if not isinstance(raw, dict):
-        raise SpecError(source, where, f"expected a table {{ upto, slope, intercept }}, got {type(raw).__name__}")
+        raise SpecError(source, where, f"expected a table {{ upto, slope, intercept }}, got {_kind(raw)}")
     _check_keys(raw, _SEGMENT_KEYS, _SEGMENT_KEYS, source, where)
     return Segment(
         upto=parse_number(raw["upto"], source, f"{where}.upto"),
@@ -176,7 +202,7 @@ def _parse_segment(raw: object, source: str, where: str) -> Segment:
 
 def _parse_cage(raw: object, source: str, where: str) -> Cage:
     if not isinstance(raw, dict):
-        raise SpecError(source, where, f"expected a table, got {type(raw).__name__}")
+        raise SpecError(source, where, f"expected a table, got {_kind(raw)}")
     _check_keys(raw, _CAGE_KEYS, _CAGE_KEYS, source, where)
     name = _string(raw["name"], source, f"{where}.name")
     metric_raw = raw["metric"]
@@ -189,7 +215,7 @@ def _parse_cage(raw: object, source: str, where: str) -> Cage:
     above = parse_number(raw["above"], source, f"{where}.above")
     segs_raw = raw["segments"]
     if not isinstance(segs_raw, list):
-        raise SpecError(source, f"{where}.segments", f"expected an array of tables, got {type(segs_raw).__name__}")
+        raise SpecError(source, f"{where}.segments", f"expected an array of tables, got {_kind(segs_raw)}")
     if not segs_raw:
         raise SpecError(source, f"{where}.segments", "a cage needs at least one segment")
     segments = tuple(_parse_segment(s, source, f"{where}.segments[{i}]") for i, s in enumerate(segs_raw))
@@ -214,8 +240,8 @@ def loads(text: str, source: str = "<string>", *, sha256: str | None = None) -> 
     _check_keys(doc, _TOP_KEYS, {"name", "cage"}, source, "")
     name = _string(doc["name"], source, "name")
     description = doc.get("description", "")
-    if not isinstance(description, str):
-        raise SpecError(source, "description", f"expected a string, got {type(description).__name__}")
+    if not isinstance(description, str) or isinstance(description, _FloatLiteral):
+        raise SpecError(source, "description", f"expected a string, got {_kind(description)}")
     cages_raw = doc["cage"]
     if not isinstance(cages_raw, list):
         raise SpecError(source, "cage", "expected an array of tables ([[cage]])")

@@ -209,8 +209,8 @@ def to_smtlib(query: Query, header: Mapping[str, str]) -> str:
         "(set-logic ALL)",
         "(set-option :produce-models true)",
     ]
-    for name, var in query.builder.decls.items():
-        lines.append(f"(declare-fun {name} () {var.sort().sexpr()})")
+    for var in query.builder.decls.values():
+        lines.append(f"(declare-fun {var.sexpr()} () {var.sort().sexpr()})")  # sexpr quotes |odd names|
     lines += [f"(assert {p.sexpr()})" for p in query.premises]
     lines.append("(check-sat)")
     lines.append(f"(assert {z3.Not(query.conclusion).sexpr()})")

@@ -67,8 +67,26 @@ def _metric(qb: QueryBuilder, name: str) -> tuple[rules.MetricValue[Any, Any], l
     return rules.MetricValue(value, inf), [value >= 0, z3.Implies(inf, value == 0)]
 
 
-def _close(a: float, b: Fraction) -> bool:
-    return math.isfinite(a) and abs(a - float(b)) <= REPLAY_ATOL + REPLAY_RTOL * abs(float(b))
+def _close(a: float, b: Fraction, slack: float = 0.0) -> bool:
+    return math.isfinite(a) and abs(a - float(b)) <= REPLAY_ATOL + REPLAY_RTOL * abs(float(b)) + slack
+
+
+def _cage_slack(cage: Cage, m: Fraction | None) -> float:
+    """Float error of a cage value at metric m: a few ulps of slope * m and of the
+    intercepts (a steep segment magnifies the rounding of m itself)."""
+    if m is None:
+        return 0.0
+    big = max(max(abs(s.slope) * abs(m) + abs(s.intercept) for s in cage.segments), abs(cage.above))
+    return 8 * 2.0**-52 * float(big)
+
+
+def _state_slack(spec: CageSpec, ev: rules.Evaluation[Any, bool]) -> float:
+    """The largest cage slack at the exact metrics of an exactly evaluated state."""
+    out = 0.0
+    for c in spec.cages:
+        mv = ev.metrics[c.metric]
+        out = max(out, _cage_slack(c, None if mv.infinite else Fraction(mv.value)))
+    return out
 
 
 def _f(x: Any) -> float:
@@ -107,7 +125,7 @@ def cage_range(cage: Cage) -> Query:
         if 0 <= exact <= 1:
             return f"exact brake {exact} at metric {mv} is within [0, 1]"
         got = _np_cage(cage, mv)
-        if not _close(got, exact):
+        if not _close(got, exact, _cage_slack(cage, mv)):
             return f"numpy brake {got!r} differs from exact {exact}"
         cex["brake"] = exact
         return None
@@ -137,7 +155,7 @@ def cage_monotone(cage: Cage) -> Query:
         if elo >= ehi:
             return f"exact brakes {elo} >= {ehi}: no decrease"
         nlo, nhi = _np_cage(cage, mlo), _np_cage(cage, mhi)
-        if not (_close(nlo, elo) and _close(nhi, ehi)):
+        if not (_close(nlo, elo, _cage_slack(cage, mlo)) and _close(nhi, ehi, _cage_slack(cage, mhi))):
             return f"numpy brakes {nlo!r}, {nhi!r} differ from exact {elo}, {ehi}"
         cex["brake@lo"], cex["brake@hi"] = elo, ehi
         return None
@@ -386,13 +404,13 @@ def semantics_risk_monotone(spec: CageSpec) -> Query:
 
     def replay(cex: Counterexample) -> str | None:
         a, b, w, c, d = (cex[k] for k in ("gap_m@1", "v_host_mps@1", "v_lead_mps", "gap_m@2", "v_host_mps@2"))
-        e1 = Fraction(runtime.evaluate_exact(spec, a, b, w, 0).arbitration.demand)
-        e2 = Fraction(runtime.evaluate_exact(spec, c, d, w, 0).arbitration.demand)
+        ev1, ev2 = runtime.evaluate_exact(spec, a, b, w, 0), runtime.evaluate_exact(spec, c, d, w, 0)
+        e1, e2 = Fraction(ev1.arbitration.demand), Fraction(ev2.arbitration.demand)
         if e1 >= e2:
             return f"exact demands {e1} >= {e2}"
         n1 = float(_np_eval(spec, a, b, w, 0).demand[0])
         n2 = float(_np_eval(spec, c, d, w, 0).demand[0])
-        if not (_close(n1, e1) and _close(n2, e2)):
+        if not (_close(n1, e1, _state_slack(spec, ev1)) and _close(n2, e2, _state_slack(spec, ev2))):
             return f"numpy demands {n1!r}, {n2!r} differ from exact {e1}, {e2}"
         cex["demand@1"], cex["demand@2"] = e1, e2
         return None

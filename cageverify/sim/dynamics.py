@@ -66,7 +66,10 @@ class VehicleParams:
         for f in fields(self):
             v = getattr(self, f.name)
             if not isinstance(v, Fraction):
-                object.__setattr__(self, f.name, Fraction(v))
+                try:
+                    object.__setattr__(self, f.name, Fraction(v))
+                except (TypeError, ValueError, OverflowError):
+                    raise ValueError(f"vehicle parameter {f.name} must be a finite number, got {v!r}") from None
         for f in fields(self):
             if getattr(self, f.name) <= 0:
                 raise ValueError(f"vehicle parameter {f.name} must be positive")

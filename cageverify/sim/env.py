@@ -110,6 +110,9 @@ class CageWrapper(gym.ActionWrapper[np.ndarray, np.ndarray, np.ndarray]):
         obs, reward, term, trunc, info = self.env.step(self.action(action))
         res = self._last
         assert res is not None
+        rp = self._state().cfg.reward
+        if rp.penalty_on and bool(res.intervened[0]):
+            reward = float(reward) + float(rp.cage_penalty)  # r_sc, as in the batched env
         info = dict(info)
         info["policy_action"] = float(np.asarray(action, dtype=np.float64).reshape(-1)[0])
         info["cage"] = {

@@ -27,6 +27,7 @@ Errors name the file and the field (``lead.points[1].t_s``) and exit with code 2
 
 from __future__ import annotations
 
+import json
 import math
 import tomllib
 from dataclasses import dataclass
@@ -74,7 +75,7 @@ class Scenario:
 
     def to_toml(self) -> str:
         pts = ",\n".join(f"  {{ t_s = {t!r}, value = {v!r} }}" for t, v in zip(self.times_s, self.values, strict=True))
-        return (f'name = "{self.name}"\ndescription = "{self.description}"\n'
+        return (f"name = {json.dumps(self.name)}\ndescription = {json.dumps(self.description)}\n"
                 f"duration_s = {self.duration_s!r}\nfriction = {self.friction!r}\n\n[initial]\n"
                 f"gap_m = {self.gap_m!r}\nv_host_mps = {self.v_host_mps!r}\nv_lead_mps = {self.v_lead_mps!r}\n"
                 f'a_host_mps2 = {self.a_host_mps2!r}\n\n[lead]\nprofile = "{self.profile}"\npoints = [\n{pts},\n]\n')
@@ -104,6 +105,13 @@ def _keys(table: Any, allowed: set[str], required: set[str], source: str, where:
     for k in sorted(required):
         if k not in table:
             raise ScenarioError(source, f"{where}.{k}" if where else k, "missing required key")
+
+
+def _accel(raw: Any, friction: Any, source: str) -> float:
+    """Initial host acceleration: within the friction limit mu g (no tyre gives more)."""
+    mu = _num(friction, source, "friction", lo=0.0, lo_open=True, hi=1.2)
+    lim = mu * 9.81
+    return _num(raw, source, "initial.a_host_mps2", lo=-lim, hi=lim)
 
 
 def loads(text: str, source: str = "<scenario>") -> Scenario:
@@ -146,7 +154,7 @@ def loads(text: str, source: str = "<scenario>") -> Scenario:
         gap_m=_num(init["gap_m"], source, "initial.gap_m", lo=0.0, lo_open=True),
         v_host_mps=_num(init["v_host_mps"], source, "initial.v_host_mps", lo=0.0, hi=80.0),
         v_lead_mps=_num(init["v_lead_mps"], source, "initial.v_lead_mps", lo=0.0, hi=80.0),
-        a_host_mps2=_num(init.get("a_host_mps2", 0.0), source, "initial.a_host_mps2", lo=-12.0, hi=12.0),
+        a_host_mps2=_accel(init.get("a_host_mps2", 0.0), doc["friction"], source),
         profile=lead["profile"], times_s=tuple(times), values=tuple(values), source=source,
     )
 

@@ -1,0 +1,1 @@
+"""The cageverify unit and integration tests (run: python -m pytest tests)."""
