@@ -288,6 +288,40 @@ def train(
                   f"{result.out_dir}/policy", highlight=False, markup=False)
 
 
+@app.command("plot-training")
+def plot_training_cmd(
+    runs: Annotated[list[Path], typer.Argument(help="Run folders (with metrics.jsonl); seeds of a model are averaged.")],
+    output: Annotated[Path, typer.Option("-o", "--output", help="Image file (png, pdf or svg).")] = Path("training.png"),
+    window: Annotated[int, typer.Option(help="Moving-average window [episodes].", min=1)] = 20,
+) -> None:
+    """Per-episode training reward, raw and moving average (the paper's Figures 5 and 6)."""
+    from cageverify.train.plots import plot_training, read_metrics
+
+    groups: dict[str, list[Path]] = {}
+    for r in runs:
+        try:
+            cfg = json.loads((r / "config.json").read_text())
+            read_metrics(r)
+        except (OSError, ValueError) as e:
+            _fail(InputError(r, None, f"not a training run folder ({e})"))
+        groups.setdefault(str(cfg.get("name", r.name)), []).append(r)
+    _writable_dir(output.parent, "--output")
+    plot_training(groups, output, window=window)
+    out.print(f"wrote {output}", highlight=False, markup=False)
+
+
+@app.command("plot-reward")
+def plot_reward_cmd(
+    output: Annotated[Path, typer.Option("-o", "--output", help="Image file (png, pdf or svg).")] = Path("reward.png"),
+) -> None:
+    """Draw the training reward as a function of the headway."""
+    from cageverify.train.plots import plot_reward
+
+    _writable_dir(output.parent, "--output")
+    plot_reward(output)
+    out.print(f"wrote {output}", highlight=False, markup=False)
+
+
 @app.command("check-ledger")
 def check_ledger(
     directory: Annotated[Path, typer.Argument(help="A ledger folder, e.g. proofs/kuutti2021.")],

@@ -77,14 +77,7 @@ def closed_loop(ops: Ops[Any, Any], spec: CageSpec, params: VehicleParams, rewar
     cap = c(reward.th_cap_s)
     th_now = _capped_th(ops, ev.metrics[Metric.TIME_HEADWAY], cap)
     th_next = _capped_th(ops, rules.metrics(ops, nxt.gap_m, nxt.v_host_mps, nxt.v_lead_mps)[Metric.TIME_HEADWAY], cap)
-    err = ops.div(ops.sub(th_next, c(reward.target_th_s)), c(reward.width_th_s))
-    r_th = ops.maximum(zero, ops.sub(one, ops.mul(err, err)))
-    rate = ops.div(ops.sub(th_next, th_now), c(params.dt_s))
-    toward = ops.where(ops.lt(th_now, c(reward.target_th_s)), rate, ops.neg(rate))
-    r_dir = ops.mul(c(reward.direction_weight), ops.minimum(ops.maximum(toward, ops.neg(one)), one))
-    r = ops.add(r_th, r_dir)
-    if reward.penalty_on:
-        r = ops.add(r, ops.where(intervened, c(reward.cage_penalty), zero))
+    r = headway_reward(ops, reward, th_now, th_next, intervened, params.dt_s)
 
     th = ev.metrics[Metric.TIME_HEADWAY]
     ttc = ev.metrics[Metric.TIME_TO_COLLISION]
@@ -103,6 +96,22 @@ def closed_loop(ops: Ops[Any, Any], spec: CageSpec, params: VehicleParams, rewar
     for cage in spec.cages:
         out[f"cage:{cage.name}"] = ev.cage_brakes[cage.name]
     return out
+
+
+def headway_reward(ops: Ops[Any, Any], reward: RewardParams, th_now: Any, th_next: Any, intervened: Any,
+                   dt_s: Fraction) -> Any:
+    """r = r_th + r_dir + r_sc of the module docstring, from capped headways."""
+    c = ops.const
+    zero, one = c(Fraction(0)), c(Fraction(1))
+    err = ops.div(ops.sub(th_next, c(reward.target_th_s)), c(reward.width_th_s))
+    r_th = ops.maximum(zero, ops.sub(one, ops.mul(err, err)))
+    rate = ops.div(ops.sub(th_next, th_now), c(dt_s))
+    toward = ops.where(ops.lt(th_now, c(reward.target_th_s)), rate, ops.neg(rate))
+    r_dir = ops.mul(c(reward.direction_weight), ops.minimum(ops.maximum(toward, ops.neg(one)), one))
+    r = ops.add(r_th, r_dir)
+    if reward.penalty_on:
+        r = ops.add(r, ops.where(intervened, c(reward.cage_penalty), zero))
+    return r
 
 
 def clip_obs(ops: Ops[Any, Any], x: Any, box: tuple[int, int]) -> Any:
