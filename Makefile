@@ -6,7 +6,7 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: prove test lint typecheck pytest property fast mutation-fast bench ledger plot clean
+.PHONY: prove test lint typecheck pytest property fast mutation-fast bench ledger plot clean models
 
 $(STAMP): pyproject.toml constraints.txt
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -48,3 +48,9 @@ plot: $(STAMP)
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache .hypothesis build *.egg-info
+
+# the shipped models: five configs x three seeds, two at a time (about 6 min each on one core)
+MODELS := ddpg ddpg_sc ddpg_sc_nopenalty shallow_ddpg shallow_ddpg_sc
+models: $(STAMP)
+	printf '%s\n' $(foreach m,$(MODELS),$(foreach s,0 1 2,$(m):$(s))) | \
+	  xargs -P 2 -I{} sh -c 'm=$${1%%:*}; s=$${1##*:}; $(BIN)/cageverify train training/$$m.toml --seed $$s -o training/runs/$$m/seed$$s --json > /dev/null' _ {}

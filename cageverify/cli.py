@@ -322,6 +322,27 @@ def plot_reward_cmd(
     out.print(f"wrote {output}", highlight=False, markup=False)
 
 
+@app.command()
+def results(
+    runs_root: Annotated[Path, typer.Argument(help="Folder of runs: <model>/seed<k>/ (e.g. training/runs).")],
+    out_dir: Annotated[Path, typer.Option("--out", "-o", help="Where the curves and results.json go.")] = Path("training"),
+    test_episodes: Annotated[int, typer.Option(help="Naturalistic test episodes per seed (5 min each).", min=1)] = 24,
+) -> None:
+    """Training figures and a naturalistic test (cages disabled) of every trained model."""
+    from cageverify.train.results import build
+
+    if not runs_root.is_dir():
+        _fail(InputError(runs_root, None, "not a folder"))
+    _writable_dir(out_dir, "--out")
+    try:
+        res, table = build(runs_root, out_dir, test_episodes)
+    except InputError as e:
+        _fail(e)
+    if not res:
+        _fail(InputError(runs_root, None, "no finished runs (<model>/seed<k>/policy) found"))
+    print(table)
+
+
 @app.command("check-ledger")
 def check_ledger(
     directory: Annotated[Path, typer.Argument(help="A ledger folder, e.g. proofs/kuutti2021.")],

@@ -71,6 +71,7 @@ class TraceWriter:
         self.meta.setdefault("version", __version__)
         fd, tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".tmp", dir=self.path.parent)
         os.close(fd)
+        os.chmod(tmp, 0o644)
         self._tmp = Path(tmp)
         # lz4: decodes ~3x faster than zstd for a ~15 % larger file; audits are read-bound
         self._writer = pq.ParquetWriter(self._tmp, self.schema, compression="lz4")

@@ -34,6 +34,13 @@ class EpisodeSummary:
     episode_return: float
     interventions: int
     trace: str | None
+    # the paper's Table 3 metrics over the episode's steps (pre-step states)
+    min_gap_m: float = float("nan")
+    mean_gap_m: float = float("nan")
+    max_v_rel_mps: float = float("nan")
+    mean_v_rel_mps: float = float("nan")
+    min_th_s: float = float("nan")
+    mean_th_s: float = float("nan")  # over steps with a finite TH
 
 
 def policy_fingerprint(policy: object) -> tuple[str, str]:
@@ -93,6 +100,9 @@ def rollout(policy: Policy, *, seeds: Sequence[int] | None = None, scenarios: Se
     start = np.zeros(n, dtype=np.int64)  # first buffered step of each episode
     returns = np.zeros(n)
     interventions = np.zeros(n, dtype=np.int64)
+    min_gap, sum_gap = np.full(n, np.inf), np.zeros(n)
+    max_vrel, sum_vrel = np.full(n, -np.inf), np.zeros(n)
+    min_th, sum_th, n_th = np.full(n, np.inf), np.zeros(n), np.zeros(n, dtype=np.int64)
     k: int = 0
     total = int(env.limit.max())
     try:
@@ -101,6 +111,15 @@ def rollout(policy: Policy, *, seeds: Sequence[int] | None = None, scenarios: Se
             obs, reward, _term, _trunc, info = env.step(policy(obs))
             returns += reward
             interventions += info["intervened"] & running
+            gap, vrel, th = info["pre:gap_m"], info["pre:v_host_mps"] - info["pre:v_lead_mps"], info["th_s"]
+            min_gap = np.where(running, np.minimum(min_gap, gap), min_gap)
+            sum_gap += np.where(running, gap, 0.0)
+            max_vrel = np.where(running, np.maximum(max_vrel, vrel), max_vrel)
+            sum_vrel += np.where(running, vrel, 0.0)
+            fin = running & np.isfinite(th)
+            min_th = np.where(fin, np.minimum(min_th, th), min_th)
+            sum_th += np.where(fin, th, 0.0)
+            n_th += fin
             if trace_dir is not None:
                 j = int(k % CHUNK)
                 row = {
@@ -137,7 +156,10 @@ def rollout(policy: Policy, *, seeds: Sequence[int] | None = None, scenarios: Se
             index=i, seed=None if seeds is None else int(seeds[i]),
             scenario=None if scenarios is None else scenarios[i].name, steps=int(env.t[i]),
             collided=bool(env.collided[i]), episode_return=float(returns[i]),
-            interventions=int(interventions[i]), trace=str(w.path) if w is not None else None))
+            interventions=int(interventions[i]), trace=str(w.path) if w is not None else None,
+            min_gap_m=float(min_gap[i]), mean_gap_m=float(sum_gap[i] / max(env.t[i], 1)),
+            max_v_rel_mps=float(max_vrel[i]), mean_v_rel_mps=float(sum_vrel[i] / max(env.t[i], 1)),
+            min_th_s=float(min_th[i]), mean_th_s=float(sum_th[i] / max(n_th[i], 1))))
     return out
 
 

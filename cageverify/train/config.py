@@ -52,7 +52,7 @@ class TrainConfig:
     ou_theta: float = 0.15
     ou_sigma: float = 0.2
     # --- schedule (ours)
-    episodes: int = 192  # training budget: 192 five-minute episodes (16 h of driving), see training/README.md
+    episodes: int = 96  # training budget: 96 five-minute episodes (8 h of driving), see training/README.md
     num_envs: int = 16  # episodes collected in parallel (one round = num_envs episodes)
     episode_steps: int = 7500  # 5 min at 25 Hz, as in the paper
     seq_len: int = 8  # LSTM mini-batches: consecutive steps, state reset per sequence

@@ -111,7 +111,13 @@ class LoadedPolicy:
         else:
             self._window[:, :-1] = self._window[:, 1:]
             self._window[:, -1] = obs
-        return self.actor(torch.from_numpy(self._window)).numpy()[:, -1].astype(np.float64)
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)  # a network this small runs ~5x faster on one thread
+        try:
+            out = self.actor(torch.from_numpy(self._window)).numpy()[:, -1].astype(np.float64)
+        finally:
+            torch.set_num_threads(threads)
+        return out
 
 
 def load_policy(path: str | Path) -> LoadedPolicy:
