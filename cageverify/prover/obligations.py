@@ -43,6 +43,14 @@ from cageverify.ops import NumpyOps, Z3Ops
 from cageverify.prover.engine import Counterexample, Query, QueryBuilder
 from cageverify.spec import Cage, CageSpec, Metric
 
+#: Replay: the exact evaluation (the rules under ExactOps) must confirm the
+#: violation at the rational counterexample, otherwise the z3 encoding and the
+#: rules disagree: an internal error. The runtime's numpy evaluator, fed the
+#: counterexample rounded to float64, must then agree with the exact evaluation
+#: of that same float input within float rounding (a derived metric may round
+#: across a breakpoint, and then takes the neighbouring segment); anything else
+#: is an internal error. Whether the float state still violates the property is
+#: not required: a violation can be narrower than an ulp.
 #: |numpy - exact| allowed when replaying a counterexample in float64: a few
 #: ulps of the values involved (the counterexample is rounded to float64 once
 #: and then goes through a handful of correctly rounded operations)
@@ -110,6 +118,44 @@ def _exact_cage(cage: Cage, m: Fraction | None) -> Fraction:
     return runtime.cage_value_exact(cage, m)
 
 
+def _segment_mismatch(cage: Cage, m_exact: Fraction | None, m_float: float) -> bool:
+    """Whether float evaluation (float metric against float bounds) picks another
+    segment than exact evaluation (exact metric against exact bounds): rounding
+    of the metric or of a bound moved it across a breakpoint."""
+    for b in cage.bounds:
+        exact_side = m_exact is not None and m_exact <= b
+        float_side = m_float <= float(b)
+        if exact_side != float_side:
+            return True
+    return False
+
+
+def _np_matches_cage(cage: Cage, m: Fraction | None) -> str | None:
+    """numpy's brake at float64(m) equals the exact brake at m, to rounding, unless
+    rounding legitimately moved the metric across a breakpoint."""
+    got, want = _np_cage(cage, m), _exact_cage(cage, m)
+    if _close(got, want, _cage_slack(cage, m)) or _segment_mismatch(cage, m, _f(m)):
+        return None
+    return f"numpy brake {got!r} at metric {_f(m)!r} differs from the exact {want}"
+
+
+def _np_matches_state(spec: CageSpec, g: Any, v: Any, w: Any) -> str | None:
+    """numpy's cage demands at the float64-rounded state equal the exact ones at the
+    rational state, to rounding, unless the rounded metric crossed a breakpoint."""
+    ev = runtime.evaluate_exact(spec, g, v, w, 0)
+    res = _np_eval(spec, g, v, w, 0)
+    float_metric = {Metric.TIME_HEADWAY: float(res.time_headway_s[0]),
+                    Metric.TIME_TO_COLLISION: float(res.time_to_collision_s[0])}
+    for c in spec.cages:
+        got, want = float(res.cage_brake[c.name][0]), Fraction(ev.cage_brakes[c.name])
+        mv = ev.metrics[c.metric]
+        m_exact = None if mv.infinite else Fraction(mv.value)
+        if _close(got, want, _state_slack(spec, ev)) or _segment_mismatch(c, m_exact, float_metric[c.metric]):
+            continue
+        return f"numpy brake {got!r} of {c.name} differs from the exact {want}"
+    return None
+
+
 # ------------------------------------------------------------- per cage
 
 
@@ -124,9 +170,9 @@ def cage_range(cage: Cage) -> Query:
         exact = _exact_cage(cage, mv)
         if 0 <= exact <= 1:
             return f"exact brake {exact} at metric {mv} is within [0, 1]"
-        got = _np_cage(cage, mv)
-        if not _close(got, exact, _cage_slack(cage, mv)):
-            return f"numpy brake {got!r} differs from exact {exact}"
+        why = _np_matches_cage(cage, mv)
+        if why:
+            return why
         cex["brake"] = exact
         return None
 
@@ -154,9 +200,9 @@ def cage_monotone(cage: Cage) -> Query:
         elo, ehi = _exact_cage(cage, mlo), _exact_cage(cage, mhi)
         if elo >= ehi:
             return f"exact brakes {elo} >= {ehi}: no decrease"
-        nlo, nhi = _np_cage(cage, mlo), _np_cage(cage, mhi)
-        if not (_close(nlo, elo, _cage_slack(cage, mlo)) and _close(nhi, ehi, _cage_slack(cage, mhi))):
-            return f"numpy brakes {nlo!r}, {nhi!r} differ from exact {elo}, {ehi}"
+        why = _np_matches_cage(cage, mlo) or _np_matches_cage(cage, mhi)
+        if why:
+            return why
         cex["brake@lo"], cex["brake@hi"] = elo, ehi
         return None
 
@@ -221,9 +267,9 @@ def cage_full_brake_at_contact(spec: CageSpec, cage: Cage) -> Query:
         exact = Fraction(ev.cage_brakes[cage.name])
         if exact == 1:
             return "exact brake at contact is 1"
-        got = float(_np_eval(spec, g, v, w, 0).cage_brake[cage.name][0])
-        if not _close(got, exact):
-            return f"numpy brake {got!r} differs from exact {exact}"
+        why = _np_matches_state(spec, g, v, w)
+        if why:
+            return why
         cex["brake"] = exact
         return None
 
@@ -370,13 +416,12 @@ def semantics_ttc_opening_gap(spec: CageSpec) -> Query:
     def replay(cex: Counterexample) -> str | None:
         g, v, w = cex["gap_m"], cex["v_host_mps"], cex["v_lead_mps"]
         ev = runtime.evaluate_exact(spec, g, v, w, 0)
-        res = _np_eval(spec, g, v, w, 0)
         for c in ttc_cages:
             exact = Fraction(ev.cage_brakes[c.name])
             if exact > 0:
-                got = float(res.cage_brake[c.name][0])
-                if not _close(got, exact):
-                    return f"numpy brake {got!r} of {c.name} differs from exact {exact}"
+                why = _np_matches_state(spec, g, v, w)
+                if why:
+                    return why
                 cex[f"brake:{c.name}"] = exact
                 return None
         return "no TTC cage brakes at this state"
@@ -408,10 +453,12 @@ def semantics_risk_monotone(spec: CageSpec) -> Query:
         e1, e2 = Fraction(ev1.arbitration.demand), Fraction(ev2.arbitration.demand)
         if e1 >= e2:
             return f"exact demands {e1} >= {e2}"
-        n1 = float(_np_eval(spec, a, b, w, 0).demand[0])
-        n2 = float(_np_eval(spec, c, d, w, 0).demand[0])
-        if not (_close(n1, e1, _state_slack(spec, ev1)) and _close(n2, e2, _state_slack(spec, ev2))):
-            return f"numpy demands {n1!r}, {n2!r} differ from exact {e1}, {e2}"
+        # z3 likes states exactly on a breakpoint that no double holds (47/14, 0.1): the
+        # float state may then round across it, so numpy is compared with the exact
+        # evaluation of the same float state, not with the rational counterexample
+        why = _np_matches_state(spec, a, b, w) or _np_matches_state(spec, c, d, w)
+        if why:
+            return why
         cex["demand@1"], cex["demand@2"] = e1, e2
         return None
 

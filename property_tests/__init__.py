@@ -1,0 +1,1 @@
+"""Hypothesis property suites: the empirical check of the cage runtime against its proofs."""
