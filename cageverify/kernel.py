@@ -252,7 +252,3 @@ def trace(fn: Callable[..., Sequence[Any]], n_inputs: int) -> tuple[TraceOps, li
     inputs = [ops.input() for _ in range(n_inputs)]
     outputs = list(fn(ops, *inputs))
     return ops, outputs
-
-
-def output_kinds(ops: TraceOps, outputs: Sequence[Sym]) -> list[str]:
-    return [ops.nodes[s.node].kind for s in outputs]

@@ -24,7 +24,7 @@ import enum
 import logging
 import time
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from fractions import Fraction
 from typing import Any
 
@@ -257,22 +257,15 @@ def z3_answers(result: Result) -> tuple[str, str] | None:
 def reconcile(result: Result, cvc5_answers: tuple[str, str] | str) -> Result:
     """Fold cvc5's answers into a result; a disagreement is an ERROR, loudly."""
     if isinstance(cvc5_answers, str):  # cvc5 could not run on it
-        return _replace(result, cross_check=f"cvc5 failed: {cvc5_answers}")
+        return replace(result, cross_check=f"cvc5 failed: {cvc5_answers}")
     mine = z3_answers(result)
     note = f"cvc5: {cvc5_answers[0]}, {cvc5_answers[1]}"
     if mine is None or "unknown" in cvc5_answers:
-        return _replace(result, cross_check=note + " (not compared: an answer is unknown)")
+        return replace(result, cross_check=note + " (not compared: an answer is unknown)")
     if tuple(mine) == tuple(cvc5_answers):
-        return _replace(result, cross_check=note + " (agrees)")
+        return replace(result, cross_check=note + " (agrees)")
     log.error("solver disagreement on %s: z3 %s, cvc5 %s", result.id, mine, cvc5_answers)
     return Result(result.id, result.description, Verdict.ERROR, result.counterexample,
                   f"internal error: solvers disagree (z3: {mine[0]}, {mine[1]}; "
                   f"cvc5: {cvc5_answers[0]}, {cvc5_answers[1]})",
                   result.seconds, note + " (DISAGREES)")
-
-
-def _replace(r: Result, **kw: Any) -> Result:
-    d = {f: getattr(r, f) for f in ("id", "description", "verdict", "counterexample",
-                                    "reason", "seconds", "cross_check")}
-    d.update(kw)
-    return Result(**d)

@@ -114,6 +114,13 @@ def headway_reward(ops: Ops[Any, Any], reward: RewardParams, th_now: Any, th_nex
     return r
 
 
+def observation(ops: Ops[Any, Any], gap: Any, v: Any, a: Any, v_lead: Any, th_cap_s: Fraction) -> list[Any]:
+    """The observation [v, v_dot, v_rel, TH] of a state, clipped to the observation box."""
+    th = rules.metrics(ops, gap, v, v_lead)[Metric.TIME_HEADWAY]
+    return [clip_obs(ops, v, OBS_BOX[0]), clip_obs(ops, a, OBS_BOX[1]), clip_obs(ops, ops.sub(v, v_lead), OBS_BOX[2]),
+            _capped_th(ops, th, ops.const(th_cap_s))]
+
+
 def clip_obs(ops: Ops[Any, Any], x: Any, box: tuple[int, int]) -> Any:
     return ops.minimum(ops.maximum(x, ops.const(Fraction(box[0]))), ops.const(Fraction(box[1])))
 

@@ -20,20 +20,20 @@ from typing import Any
 
 import numpy as np
 
-from cageverify import kernel, rules
+from cageverify import kernel
 from cageverify.ops import NumpyOps
 from cageverify.sim.dynamics import VehicleParams
 from cageverify.sim.lead import LeadParams, NaturalisticLead
-from cageverify.sim.loop import OBS_BOX, RewardParams, clip_obs, closed_loop, output_names
+from cageverify.sim.loop import OBS_BOX, RewardParams, closed_loop, observation, output_names
 from cageverify.sim.scenario import Scenario
-from cageverify.spec import CageSpec, Metric
+from cageverify.spec import CageSpec
 from cageverify.spec import resolve as resolve_spec
 
 EPISODE_STEPS = 7500  # 5 min at 25 Hz (PAPER.md)
-TH_OBS_CAP_S = 10.0
+TH_OBS_CAP_S = float(RewardParams().th_cap_s)
 #: observation bounds (float32 Box): v [m/s], v_dot [m/s^2], v_rel = v_host - v_lead [m/s], TH [s]
-OBS_LOW = np.array([0.0, -15.0, -80.0, 0.0], dtype=np.float32)
-OBS_HIGH = np.array([80.0, 15.0, 80.0, TH_OBS_CAP_S], dtype=np.float32)
+OBS_LOW = np.array([*(lo for lo, _ in OBS_BOX), 0.0], dtype=np.float32)
+OBS_HIGH = np.array([*(hi for _, hi in OBS_BOX), TH_OBS_CAP_S], dtype=np.float32)
 
 
 @dataclass(frozen=True)
@@ -111,11 +111,8 @@ def _masked_step(ops: Any, spec: CageSpec, cfg: SimConfig, *xs: Any) -> list[Any
     out["reward"] = ops.where(live, out["reward"], ops.const(Fraction(0)))
     out["collision"] = ops.and_(live, out["collision"])
     # observation of the (masked) post-step state
-    ms = rules.metrics(ops, out["gap_m"], out["v_host_mps"], out["v_lead_mps"])[Metric.TIME_HEADWAY]
-    cap = ops.const(cfg.reward.th_cap_s)
-    obs_th = ops.where(ms.infinite, cap, ops.minimum(ms.value, cap))
-    obs = [clip_obs(ops, out["v_host_mps"], OBS_BOX[0]), clip_obs(ops, out["a_host_mps2"], OBS_BOX[1]),
-           clip_obs(ops, ops.sub(out["v_host_mps"], out["v_lead_mps"]), OBS_BOX[2]), obs_th]
+    obs = observation(ops, out["gap_m"], out["v_host_mps"], out["a_host_mps2"], out["v_lead_mps"],
+                      cfg.reward.th_cap_s)
     return [*(out[k] for k in output_names(spec)), *obs]
 
 
@@ -200,13 +197,11 @@ class VectorFollowing:
 
     def observe(self) -> np.ndarray:
         obs = np.empty((self.n, 4), dtype=np.float32)
-        obs[:, 0] = self.v
-        obs[:, 1] = self.a
-        obs[:, 2] = self.v - self.v_lead
         with np.errstate(divide="ignore", invalid="ignore"):
-            th = rules.metrics(NumpyOps(), self.gap, self.v, self.v_lead)[Metric.TIME_HEADWAY]
-        obs[:, 3] = np.where(th.infinite, TH_OBS_CAP_S, np.minimum(th.value, TH_OBS_CAP_S))
-        return np.clip(obs, OBS_LOW, OBS_HIGH)
+            parts = observation(NumpyOps(), self.gap, self.v, self.a, self.v_lead, self.cfg.reward.th_cap_s)
+        for j, x in enumerate(parts):
+            obs[:, j] = x
+        return obs
 
     def step(self, actions: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, np.ndarray]]:
         """Advance every running episode one step. Returns (obs, reward, terminated,
