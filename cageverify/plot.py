@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from fractions import Fraction
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -74,9 +75,17 @@ def plot_spec(spec: CageSpec, out: str | Path, *, check_jumps: bool = True) -> l
         ax.set_ylim(-0.05, 1.1)
         ax.grid(alpha=0.3)
     fig.suptitle(f"{spec.name}: brake demanded by each cage", fontsize=11)
+    save_figure(fig, out)
+    return jumps
+
+
+def save_figure(fig: Any, out: str | Path) -> Path:
+    """Lay out, write (format from the suffix, no software stamp in PNGs) and close a figure."""
+    import matplotlib.pyplot as plt
+
     fig.tight_layout()
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=120, metadata={"Software": None} if out.suffix == ".png" else None)
     plt.close(fig)
-    return jumps
+    return out

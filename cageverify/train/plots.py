@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from cageverify.ops import NumpyOps
+from cageverify.plot import save_figure
 from cageverify.sim.dynamics import VehicleParams
 from cageverify.sim.loop import RewardParams, headway_reward
 
@@ -43,12 +44,7 @@ def plot_reward(out: str | Path, reward: RewardParams | None = None) -> Path:
     ax.set_title("reward: r_th + r_dir + r_sc (cageverify.sim.loop)")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=120, metadata={"Software": None} if out.suffix == ".png" else None)
-    plt.close(fig)
-    return out
+    return save_figure(fig, out)
 
 
 def read_metrics(run: str | Path) -> list[dict[str, object]]:
@@ -84,10 +80,5 @@ def plot_training(runs: dict[str, list[Path]], out: str | Path, *, window: int =
     ax.set_title(f"training curves: raw (light) and {window}-episode moving average")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=120, metadata={"Software": None} if out.suffix == ".png" else None)
-    plt.close(fig)
-    return out
+    return save_figure(fig, out)
 
