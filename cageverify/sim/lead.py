@@ -56,9 +56,6 @@ class NaturalisticLead:
         self.dt = dt_s
         self.rng = np.random.default_rng(seed)
         self.block = block
-        self._accel = np.empty(0)
-        self._emerg = np.empty(0, bool)
-        self._pos = 0
         self._left = 0  # steps left in the current segment
         self._cur = 0.0
         self._cur_emerg = False
@@ -75,7 +72,8 @@ class NaturalisticLead:
             self._cur_emerg = False
         self._left = max(1, round(dur / self.dt))
 
-    def _refill(self) -> None:
+    def block_of_steps(self) -> tuple[np.ndarray, np.ndarray]:
+        """The next ``block`` steps: desired accelerations [m/s^2] and emergency flags."""
         accel = np.empty(self.block)
         emerg = np.empty(self.block, bool)
         i = 0
@@ -87,21 +85,7 @@ class NaturalisticLead:
             emerg[i:i + k] = self._cur_emerg
             self._left -= k
             i += k
-        self._accel, self._emerg, self._pos = accel, emerg, 0
-
-    def next(self) -> tuple[float, bool]:
-        """(desired acceleration [m/s^2], emergency) for the next step."""
-        if self._pos >= self._accel.size:
-            self._refill()
-        a, e = self._accel[self._pos], self._emerg[self._pos]
-        self._pos += 1
-        return float(a), bool(e)
-
-    def take(self, n: int) -> tuple[np.ndarray, np.ndarray]:
-        out_a, out_e = np.empty(n), np.empty(n, bool)
-        for i in range(n):
-            out_a[i], out_e[i] = self.next()
-        return out_a, out_e
+        return accel, emerg
 
 
 def governor(ops: Ops[Any, Any], desired: Any, emergency: Any, v_lead_mps: Any, dt_s: Fraction,

@@ -75,8 +75,7 @@ class _LeadBank:
     def _fill(self, i: int) -> None:
         src = self.sources[i]
         if isinstance(src, NaturalisticLead):
-            src._refill()
-            self.accel[i], self.emerg[i] = src._accel, src._emerg
+            self.accel[i], self.emerg[i] = src.block_of_steps()
         elif src is not None:  # scripted: the next chunk, zeros past its end, no governor
             lo = int(self.offset[i])
             chunk = src[lo:lo + self.block]
