@@ -39,6 +39,7 @@ bench: $(STAMP)
 	$(BIN)/python bench/bench_arbitration.py
 	$(BIN)/python bench/bench_env.py
 	$(BIN)/python bench/bench_audit.py
+	$(BIN)/python bench/bench_bmc.py
 
 ledger: $(STAMP)
 	$(BIN)/cageverify prove --ledger proofs/kuutti2021 > /dev/null; rc=$$?; [ $$rc -le 1 ] || exit $$rc

@@ -646,12 +646,17 @@ def envelope(
                                           "counterexample (scenario.toml + actions.npy).")] = Path("envelope"),
     at: Annotated[str | None, typer.Option(help="One query instead of the grid: v=25,th=2,closing=0,mu=0.8,"
                                            "decel=6 (a point; host speed [m/s], headway [s], closing speed "
-                                           "[m/s], friction, lead's maximum deceleration [m/s^2]).")] = None,
+                                           "[m/s], friction, lead's maximum deceleration [m/s^2]); gap=3 [m] "
+                                           "instead of th= for a host at rest (v=0).")] = None,
     horizon: Annotated[float, typer.Option(help="Horizon [s] (at 25 Hz).", min=0.04)] = 10.0,
-    timeout: Annotated[float | None, typer.Option(help="z3 time per query [s] (default: 10 for --at, "
-                                                  "0.75 per grid cell).", min=0.01)] = None,
+    timeout: Annotated[float | None, typer.Option(help="z3 time per query [s] (default: 2 for --at, "
+                                                  "0.25 per grid cell; the box paving has 7.5 s and 0.75 s).",
+                                                  min=0.01)] = None,
     jobs: JobsOpt = 2,
     cache: Annotated[bool, typer.Option("--cache/--no-cache", help="Reuse a cached grid result.")] = True,
+    standstill: Annotated[bool, typer.Option("--standstill/--no-standstill", help="After the grid, ask per friction "
+                                             "whether a host at rest can be driven into a lead at rest 2-3 m "
+                                             "ahead within 30 s.")] = True,
     json_out: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
     evidence: EvidenceOpt = None,
 ) -> None:
@@ -670,10 +675,13 @@ def envelope(
     try:
         cages = specmod.resolve(spec)
         if at is not None:
-            vals = _keyvals(at, "--at", ("v", "th", "closing", "mu", "decel"))
-            cfg = bmcmod.BmcConfig(horizon_steps=steps, timeout_s=10.0 if timeout is None else timeout)
-            v, th, cl = vals["v"], vals["th"], vals["closing"]
-            box = bmcmod.InitialBox.point(gap_m=v * th, v_host_mps=v, v_lead_mps=v - cl)
+            keys = ("v", "gap", "closing", "mu", "decel") if "gap=" in at.replace(" ", "") else \
+                ("v", "th", "closing", "mu", "decel")
+            vals = _keyvals(at, "--at", keys)
+            cfg = bmcmod.BmcConfig(horizon_steps=steps, timeout_s=2.0 if timeout is None else timeout)
+            v, cl = vals["v"], vals["closing"]
+            gap = vals["gap"] if "gap" in vals else v * vals["th"]
+            box = bmcmod.InitialBox.point(gap_m=gap, v_host_mps=v, v_lead_mps=v - cl)
             res = bmcmod.bmc(cages, box, vals["mu"], lead=bmcmod.LeadBounds(a_min_mps2=-vals["decel"]),
                              config=cfg, replay_dir=out_dir / "counterexample")
             if json_out:
@@ -689,18 +697,25 @@ def envelope(
                 result = envmod.run_envelope(cages, config=cfg, out_dir=out_dir, jobs=jobs, use_cache=cache,
                                              progress=lambda k, n: prog.update(task, completed=k, total=n))
             envmod.plot_envelope(result, out_dir / "envelope.png")
+            still = [] if not standstill else envmod.standstill(cages, result.grid.friction, out_dir=out_dir)
             if json_out:
-                print(json.dumps(result.to_json(), indent=2))
+                print(json.dumps(result.to_json() | {"standstill": still}, indent=2))
             else:
                 print(envmod.render_summary(result), end="")
-                err.print(f"wrote {out_dir}/envelope.json, envelope.png", highlight=False, markup=False)
-            verdicts = [c.verdict for c in result.cells]
+                if still:
+                    print(envmod.render_standstill(still), end="")
+                err.print(f"wrote {out_dir}/envelope.json, envelope.png" + (", standstill.json" if still else ""),
+                          highlight=False, markup=False)
+            verdicts = [c.verdict for c in result.cells] + [Verdict(r["verdict"]) for r in still]
             if evidence:
                 from cageverify import records
 
                 counts = result.counts()
+                checks = [{"name": f"standstill at mu {float(Fraction(r['friction'])):g}", "verdict": r["verdict"],
+                           "detail": envmod.render_standstill([r]).splitlines()[1].strip()} for r in still]
                 _evidence(records.envelope, evidence, out_dir / "envelope.json",
-                          {v.value: counts.get(v, 0) for v in Verdict} | {"cells": len(result.cells)},
+                          {v.value: counts.get(v, 0) for v in Verdict} | {"cells": len(result.cells),
+                                                                           "checks": checks},
                           spec=cages, command=sys.argv,
                           images={str(out_dir / "envelope.png"): "the envelope: proved, refuted, unknown cells"})
     except InputError as e:

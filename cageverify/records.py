@@ -386,7 +386,8 @@ def envelope(evidence_dir: str | Path, result_json_path: str | Path, summary: Ma
                         verdict=_verdict_of_counts(n["proved"], n["refuted"], n["unknown"], n["error"]),
                         title=f"Bounded model checking of the caged closed loop ({s.name})",
                         about={"spec": _spec_file(s), **_code("analysis/envelope.py", "analysis/bmc.py",
-                                                              "sim/dynamics.py", "rules.py", "ops.py")},
+                                                              "analysis/paving.py", "sim/dynamics.py", "rules.py",
+                                                              "ops.py")},
                         figures=figures, checks=checks, artefacts=artefacts, captions=captions)
 
 

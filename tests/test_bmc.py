@@ -176,7 +176,7 @@ def test_full_braking_cage_is_proved_for_a_box(full_brake: specmod.CageSpec) -> 
     box = InitialBox(v_host_mps=(Fraction(20), Fraction(25)), time_headway_s=(Fraction(3, 2), Fraction(2)),
                      closing_mps=(Fraction(0), Fraction(2)))
     for cfg in (BmcConfig(horizon_steps=40),
-                BmcConfig(horizon_steps=40, use_intervals=False, falsify=False, timeout_s=20)):
+                BmcConfig(horizon_steps=40, use_intervals=False, falsify=False, paving_timeout_s=0, timeout_s=20)):
         r = bmc.bmc(full_brake, box, MU, config=cfg)
         assert r.verdict is Verdict.PROVED, r.reason
         assert r.proved_steps == 40 and r.counterexample is None

@@ -66,6 +66,17 @@ def test_envelope_at_one_point_proves_the_full_braking_toy_over_a_short_horizon(
     assert "verdict: proved" in proc.stdout
 
 
+def test_envelope_at_rest_refutes_the_bundled_cages_by_a_creeping_collision(tmp_path: Path) -> None:
+    """At rest TH = TTC = +inf: the paper's cages brake nothing, and a policy at full
+    throttle reaches a lead at rest 3 m ahead (``gap=`` instead of ``th=`` at v = 0)."""
+    proc = run_cli("envelope", "--at", "v=0,gap=3,closing=0,mu=0.8,decel=6", "--horizon", "30", "-o", tmp_path,
+                   "--json", timeout_s=300)
+    assert proc.returncode == 1, proc.stdout + proc.stderr
+    doc = json.loads(proc.stdout)
+    assert doc["verdict"] == "refuted" and doc["replay"]["collided"]
+    assert (tmp_path / "counterexample" / "scenario.toml").is_file()
+
+
 def test_envelope_bad_point_is_one_line_and_exit_2(tmp_path: Path) -> None:
     proc = run_cli("envelope", "--at", "v=25,th=2", "-o", tmp_path)
     lines = stderr_lines(proc)

@@ -70,8 +70,17 @@ How a query is decided (:func:`bmc`)
    counterexample (an under-approximation may only ever refute);
 2. *intervals* (:func:`interval_proof`): the enclosures alone, if every step's
    gap is surely > 0 (a proof);
-3. *z3* (:func:`decide`): the incremental unrolling; windows the enclosures
-   already prove are skipped (their facts stay asserted).
+3. *random search* (:func:`search_falsify`): ``search_candidates`` random
+   adversaries in the simulator (initial states across the box, piecewise
+   constant lead and policy sequences), seeded by the query itself
+   (:func:`query_seed`); a hit is replayed like any counterexample;
+4. *paving* (:mod:`cageverify.analysis.paving`): the reachable states as a
+   union of boxes, split where a cage decision is undecided and merged on a
+   grid, mapped through the same traced step in vectorised outward-rounded
+   interval arithmetic; a proof if no box reaches gap <= 0 in N steps. This is
+   what proves long horizons (hundreds of steps) within seconds;
+5. *z3* (:func:`decide`): the incremental unrolling; windows the enclosures or
+   the paving already prove are skipped (their facts stay asserted).
 
 What z3 manages here (measured, this machine): the exact rational simplex on a
 chained unrolling slows down sharply with depth, because a vertex of the unrolled
@@ -79,9 +88,8 @@ system carries the exact rational trajectory, whose size grows with every step;
 even with both adversaries pinned, 27 steps take ~8 s. Unsat windows the
 enclosures nearly decide cost milliseconds; a real proof or a satisfying model
 beyond ~25-75 steps (1-3 s of driving) does not fit a 10 s budget. So long
-counterexamples come from the falsifier, long proofs only where the enclosures
-carry them, and an ``unknown`` records the steps that *were* proved
-(``proved_steps``).
+counterexamples come from the falsifiers, long proofs from the paving, and an
+``unknown`` records the steps that *were* proved (``proved_steps``).
 
 What a verdict means
 --------------------
@@ -122,6 +130,7 @@ and a grazing candidate that then does not replay is ``unknown``, never
 
 from __future__ import annotations
 
+import hashlib
 import io
 import itertools
 import json
@@ -151,7 +160,7 @@ from cageverify.spec import CageSpec
 log = logging.getLogger(__name__)
 
 #: bump when the encoding changes: part of every cache key
-ENCODING_VERSION = "bmc-1"
+ENCODING_VERSION = "bmc-2"
 
 STATE = ("gap", "v", "a", "v_lead")
 INPUTS = ("action", "a_lead")
@@ -182,6 +191,85 @@ def _pair(x: object, what: str) -> tuple[Fraction, Fraction]:
     if lo > hi:
         raise BmcInputError(None, what, f"empty interval: {lo} > {hi}")
     return lo, hi
+
+
+def search_falsify(spec: CageSpec, box: InitialBox, friction: Fraction, *, lead: LeadBounds | None = None,
+                   params: VehicleParams | None = None, horizon_steps: int = 250, candidates: int = 1024,
+                   seed: int = 0) -> Counterexample | None:
+    """Random adversaries in the batched simulator, where the obvious ones found nothing:
+    initial states drawn from the box (half of them at its corners), lead accelerations
+    piecewise constant over random stretches of 3-60 steps (a_min, 0, a_max or uniform
+    in between), the policy at full throttle or, for a third of the candidates,
+    piecewise constant too. Seeded: the same query and seed try the same candidates.
+    Returns the earliest collision found, or None."""
+    lb = lead or LeadBounds()
+    p = params or VehicleParams()
+    n = horizon_steps
+    dt = float(p.dt_s)
+    rng = np.random.default_rng(seed)
+    width = 512
+    env = _env(spec, p, width)
+    a_min, a_max = float(lb.a_min_mps2), float(lb.a_max_mps2)
+    gap_pair = box.gap_m if box.gap_m is not None else box.time_headway_s
+    assert gap_pair is not None
+    best: tuple[int, Counterexample] | None = None
+    for start in range(0, candidates, width):
+        m = min(width, candidates - start)
+        states = []
+        for r in range(width):
+            corner = r % 2 == 0
+            pick = (lambda lo_hi: lo_hi[int(rng.integers(2))]) if corner else \
+                (lambda lo_hi: Fraction(float(rng.uniform(float(lo_hi[0]), float(lo_hi[1])))))
+            v = pick(box.v_host_mps)
+            cl = pick(box.closing_mps)
+            gp = pick(gap_pair)
+            a = pick(box.a_host_mps2)
+            gap = gp if box.gap_m is not None else gp * v
+            states.append(_box_floats(box, gap, v, max(v - cl, Fraction(0)), a))
+        scns = [Scenario(name="search", description="", duration_s=float(n * dt), friction=float(friction),
+                         gap_m=g, v_host_mps=v, v_lead_mps=vl, a_host_mps2=a, profile="acceleration",
+                         times_s=(0.0,), values=(0.0,)) for g, v, vl, a in states]
+        env.reset(None, scenarios=scns)
+        lead_seq = np.empty((width, n))
+        act_seq = np.ones((width, n))
+        for r in range(width):
+            t = 0
+            while t < n:
+                k = int(rng.integers(3, 61))
+                choice = int(rng.integers(4))
+                lead_seq[r, t:t + k] = (a_min, 0.0 if a_min <= 0 <= a_max else a_max, a_max,
+                                        float(rng.uniform(a_min, a_max)))[choice]
+                t += k
+            if r % 3 == 2:
+                t = 0
+                while t < n:
+                    k = int(rng.integers(3, 61))
+                    act_seq[r, t:t + k] = (1.0, 0.0, float(rng.uniform(-1, 1)))[int(rng.integers(3))]
+                    t += k
+        hit = np.full(width, -1)
+        for t in range(n):
+            _obs, _r, term, _tr, _info = env.step(act_seq[:, t], lead_accel=lead_seq[:, t])
+            hit = np.where((hit < 0) & term, t + 1, hit)
+            if env.done[:m].all():
+                break
+        found = [(int(hit[r]), r) for r in range(m) if hit[r] > 0]
+        if found:
+            steps, r = min(found)
+            g, v, vl, a = states[r]
+            cex = Counterexample(g, v, vl, a, float(friction), tuple(float(x) for x in act_seq[r, :steps]),
+                                 tuple(float(x) for x in lead_seq[r, :steps]),
+                                 f"random search (seed {seed}, candidate {start + r} of {candidates})", dt)
+            if best is None or steps < best[0]:
+                best = (steps, cex)
+            break  # the first batch with a collision is enough
+    return None if best is None else best[1]
+
+
+def query_seed(spec: CageSpec, box: InitialBox, friction: Fraction, lead: LeadBounds) -> int:
+    """A seed for the random search fixed by the query itself (same query, same candidates)."""
+    doc = json.dumps({"spec": spec.sha256, "box": box.to_json(), "mu": str(friction),
+                      "lead": [str(lead.a_min_mps2), str(lead.a_max_mps2)]}, sort_keys=True)
+    return int(hashlib.sha256(doc.encode()).hexdigest()[:8], 16)
 
 
 # ================================================================= the query
@@ -299,12 +387,14 @@ class BmcConfig:
     horizon_steps: int = 250  # N [steps]; 250 = 10 s at 25 Hz
     check_every: int = 25  # [steps] check for a collision every this many steps (and at N)
     margin_m: Fraction = Fraction(1, 20)  # [m] first ask for gap <= -margin (robust replay)
-    timeout_s: float = 10.0  # [s] wall-clock budget for the z3 part of one query
+    timeout_s: float = 2.0  # [s] wall-clock budget for the z3 part of one query
     pwl_pieces: int = 4  # pieces of the piecewise-linear envelopes of v^2 and P / v
     grid_subdivisions: int = 2  # cells per cage segment for TH/TTC used as values
     falsify: bool = True  # try the obvious adversaries in the simulator first
     use_z3: bool = True  # False: falsifier and intervals only (fast screening)
     use_intervals: bool = True  # False: no interval-only proof (z3 must prove it)
+    search_candidates: int = 1024  # random adversaries tried in the simulator after the obvious ones (0: none)
+    paving_timeout_s: float = 7.5  # [s] budget for the box-paving proof (0: not tried)
 
     def __post_init__(self) -> None:
         if isinstance(self.horizon_steps, bool) or not isinstance(self.horizon_steps, int) or self.horizon_steps < 1:
@@ -318,6 +408,12 @@ class BmcConfig:
             raise BmcInputError(None, "margin_m", "must not be negative")
         if not (isinstance(self.timeout_s, int | float) and math.isfinite(self.timeout_s) and self.timeout_s > 0):
             raise BmcInputError(None, "timeout_s", "must be a positive number of seconds")
+        if isinstance(self.search_candidates, bool) or not isinstance(self.search_candidates, int) \
+                or not 0 <= self.search_candidates <= 1_000_000:
+            raise BmcInputError(None, "search_candidates", "must be an integer in [0, 1000000]")
+        if not (isinstance(self.paving_timeout_s, int | float) and math.isfinite(self.paving_timeout_s)
+                and self.paving_timeout_s >= 0):
+            raise BmcInputError(None, "paving_timeout_s", "must be a non-negative number of seconds")
         if not isinstance(self.pwl_pieces, int) or not 1 <= self.pwl_pieces <= 64:
             raise BmcInputError(None, "pwl_pieces", "must be an integer in [1, 64]")
         if not isinstance(self.grid_subdivisions, int) or not 1 <= self.grid_subdivisions <= 64:
@@ -902,11 +998,12 @@ def _guarded_where(g: StepGraph, i: int, env: Mapping[int, Interval], base: Mapp
     return out
 
 
-def _eval_refined(g: StepGraph, i: int, env: Mapping[int, Interval], base: Mapping[int, Any]) -> Any:
+def _eval_refined(g: StepGraph, i: int, env: Mapping[int, Interval], base: Mapping[int, Any], *,
+                  dependents: bool = False) -> Any:
     """Node i's enclosure with some nodes' enclosures narrowed (``env``)."""
     region: set[int] = set()
     for x in env:
-        region |= g.depends.get(x, {x})
+        region |= _dependents(g, x) if dependents else g.depends.get(x, {x})
     memo: dict[int, Any] = {}
 
     def ev(j: int) -> Any:
@@ -925,6 +1022,126 @@ def _eval_refined(g: StepGraph, i: int, env: Mapping[int, Interval], base: Mappi
         return got
 
     return ev(i)
+
+
+_DEPENDENTS: dict[int, tuple[tuple[_Node, ...], dict[int, frozenset[int]]]] = {}
+
+
+def _dependents(g: StepGraph, x: int) -> frozenset[int]:
+    """The live nodes whose value depends on node x (x included), memoised per graph."""
+    key = id(g.nodes)
+    got = _DEPENDENTS.get(key)
+    if got is None or got[0] is not g.nodes:
+        if len(_DEPENDENTS) > 256:
+            _DEPENDENTS.clear()
+        got = _DEPENDENTS[key] = (g.nodes, {})
+    dep = got[1].get(x)
+    if dep is None:
+        d = {x}
+        for i in g.order:
+            if i > x and any(a in d for a in g.nodes[i].args):
+                d.add(i)
+        dep = got[1][x] = frozenset(d)
+    return dep
+
+
+def _iv_scale(a: Interval, c: Fraction) -> Interval:
+    """a * c for a rational constant c, rounded outward."""
+    return _iv_mul(a, Interval.of(c))
+
+
+def _narrow(g: StepGraph, env: dict[int, Interval], base: Mapping[int, Any], i: int, lo: float, hi: float,
+            depth: int = 0) -> bool:
+    """Narrow node i's enclosure to [lo, hi] in ``env`` and push the narrowing back to
+    its arguments through the simple operations (sums, constant factors, negation,
+    min/max), as interval constraint propagation does (HC4-revise). Every narrowed
+    enclosure still contains every value the node takes *on the points that satisfy
+    the constraint*; False when that set is empty."""
+    cur = env.get(i, base.get(i))
+    if not isinstance(cur, Interval):
+        return True
+    new = _meet(cur, lo, hi)
+    if new is None:
+        return False
+    if new == cur:
+        return True
+    env[i] = new
+    if depth >= 16:
+        return True
+    n = g.nodes[i]
+    op, args = n.op, n.args
+
+    def get(j: int) -> Interval:
+        v = env.get(j, base.get(j))
+        return v if isinstance(v, Interval) else Interval(-_INF, _INF)
+
+    def push(j: int, b: Interval) -> bool:
+        return _narrow(g, env, base, j, b.lo, b.hi, depth + 1)
+
+    if op == "add":
+        p, q = get(args[0]), get(args[1])
+        return push(args[0], _iv_add(new, _iv_neg(q))) and push(args[1], _iv_add(new, _iv_neg(p)))
+    if op == "sub":
+        p, q = get(args[0]), get(args[1])
+        return push(args[0], _iv_add(new, q)) and push(args[1], _iv_add(p, _iv_neg(new)))
+    if op == "neg":
+        return push(args[0], _iv_neg(new))
+    if op == "mul":
+        for k, o in ((0, 1), (1, 0)):
+            c = g.nodes[args[o]]
+            if c.op == "const" and isinstance(c.value, Fraction) and c.value != 0:
+                return push(args[k], _iv_scale(new, 1 / c.value))
+        return True
+    if op == "div":
+        c = g.nodes[args[1]]
+        if c.op == "const" and isinstance(c.value, Fraction) and c.value != 0:
+            return push(args[0], _iv_scale(new, c.value))
+        return True
+    if op in ("maximum", "minimum"):
+        p, q = get(args[0]), get(args[1])
+        if op == "maximum":  # max(p, q) in [L, U]: both <= U; the one that alone can reach L >= L
+            ok = push(args[0], Interval(-_INF, new.hi)) and push(args[1], Interval(-_INF, new.hi))
+            if ok and q.hi < new.lo:
+                ok = push(args[0], Interval(new.lo, _INF))
+            if ok and p.hi < new.lo:
+                ok = push(args[1], Interval(new.lo, _INF))
+            return ok
+        ok = push(args[0], Interval(new.lo, _INF)) and push(args[1], Interval(new.lo, _INF))
+        if ok and q.lo > new.hi:
+            ok = push(args[0], Interval(-_INF, new.hi))
+        if ok and p.lo > new.hi:
+            ok = push(args[1], Interval(-_INF, new.hi))
+        return ok
+    return True
+
+
+def _relational_where(g: StepGraph, i: int, base: Mapping[int, Any]) -> Interval:
+    """where(x < y, a, b) (or <=) with x and y both variable: a enclosed on the points
+    with x <= y, b on those with x >= y (closed: a sound superset of the strict case),
+    each by narrowing x, y and what they are computed from (:func:`_narrow`), then
+    re-evaluating the branch; each branch also stays within its plain enclosure."""
+    n = g.nodes[i]
+    c = g.nodes[n.args[0]]
+    x, y = c.args
+    parts: list[Interval] = []
+    for branch, holds in ((n.args[1], True), (n.args[2], False)):
+        env: dict[int, Interval] = {}
+        X, Y = base[x], base[y]
+        if holds:  # x <= y
+            ok = _narrow(g, env, base, x, -_INF, Y.hi) and _narrow(g, env, base, y, env.get(x, X).lo, _INF)
+        else:  # x >= y
+            ok = _narrow(g, env, base, x, Y.lo, _INF) and _narrow(g, env, base, y, -_INF, env.get(x, X).hi)
+        if not ok:
+            continue  # no point of the enclosure takes this branch
+        got = _eval_refined(g, branch, env, base, dependents=True) if env else base[branch]
+        plain = base[branch]
+        parts.append(_meet(got, plain.lo, plain.hi) or got)
+    if not parts:
+        raise InternalError("empty enclosure in a relational where")
+    out = parts[0]
+    for p in parts[1:]:
+        out = out.hull(p)
+    return out
 
 
 _CONSTS: dict[int, tuple[dict[int, _Aff], dict[int, Any]]] = {}
@@ -1033,6 +1250,8 @@ def _affine_eval(graph: StepGraph, inputs: Sequence[Interval]) -> dict[int, Any]
                 aff[i], out[i] = aff[args[2]], out[args[2]]
             elif i in graph.guards:
                 fresh(i, _guarded_where(graph, i, {}, out))
+            elif nodes[args[0]].op in ("lt", "le"):
+                fresh(i, _relational_where(graph, i, out))
             else:
                 fresh(i, out[args[1]].hull(out[args[2]]))
             continue
@@ -1750,9 +1969,11 @@ class _Outcome:
     stopped: bool | None = None
 
 
-def decide(ts: TransitionSystem, *, deadline: float) -> _Outcome:
+def decide(ts: TransitionSystem, *, deadline: float, proved_upto: int = 0) -> _Outcome:
     """Unroll incrementally; every ``check_every`` steps ask, inside push/pop, for a
-    collision in the new window, first with the margin, then at gap <= 0."""
+    collision in the new window, first with the margin, then at gap <= 0. Steps
+    1..``proved_upto`` are already proved collision-free (by intervals or paving):
+    their windows are not asked, and their gap > 0 is asserted as a fact."""
     cfg = ts.config
     n_steps = cfg.horizon_steps
     s = z3.SolverFor("QF_LRA")
@@ -1765,6 +1986,10 @@ def decide(ts: TransitionSystem, *, deadline: float) -> _Outcome:
         if depth % cfg.check_every and depth != n_steps:
             continue
         window = range(last + 1, depth + 1)
+        if depth <= proved_upto:
+            s.add(*[_var("gap", j) > 0 for j in window])
+            last = depth
+            continue
         if all(ts.enclosures[j]["gap"].lo > 0 for j in window):
             last = depth  # intervals alone prove these steps collision-free
             continue
@@ -1943,16 +2168,37 @@ def bmc(spec: CageSpec, box: InitialBox, friction: object, *, lead: LeadBounds |
     k_iv = interval_proof(ts) if cfg.use_intervals else 0
     if k_iv >= n:
         return done(Verdict.PROVED, proved=n, method="intervals", stopped=False if lb.a_max_mps2 > 0 else None)
+    if cfg.falsify and cfg.search_candidates > 0:
+        cex = search_falsify(spec, box, mu, lead=lb, params=p, horizon_steps=n, candidates=cfg.search_candidates,
+                             seed=query_seed(spec, box, mu, lb))
+        if cex is not None:
+            rep = replayed(cex)
+            if rep.verdict is Verdict.REFUTED:
+                return done(Verdict.REFUTED, proved=0, method="search", cex=cex, rep=rep)
+            return done(Verdict.ERROR, proved=0, method="search", cex=cex, rep=rep,
+                        reason=f"the random search's collision does not replay: {rep.reason}")
+    paving_note = ""
+    if cfg.paving_timeout_s > 0:
+        from cageverify.analysis import paving
+        pav = paving.prove(ts.graph, box, ts.input_enclosure, n, deadline=time.perf_counter() + cfg.paving_timeout_s)
+        extra_pav = {"paving": pav.to_json()}
+        if pav.proved:
+            return done(Verdict.PROVED, proved=n, method="paving", stopped=False if lb.a_max_mps2 > 0 else None,
+                        extra=extra_pav)
+        k_iv = max(k_iv, pav.proved_steps)
+        paving_note = f"; paving: {pav.reason}"
     if not cfg.use_z3:
         return done(Verdict.UNKNOWN, proved=k_iv, method="none",
-                    reason=f"z3 not run; intervals prove {k_iv} steps, the falsifier found nothing")
-    out = decide(ts, deadline=time.perf_counter() + cfg.timeout_s)
+                    reason=f"z3 not run; intervals and paving prove {k_iv} steps, the falsifiers found nothing"
+                           f"{paving_note}")
+    out = decide(ts, deadline=time.perf_counter() + cfg.timeout_s, proved_upto=k_iv)
     if out.kind == "proved":
         return done(Verdict.PROVED, proved=n, method="z3", stopped=out.stopped)
     if out.kind == "unknown":
         both = max(out.depth, k_iv)
         return done(Verdict.UNKNOWN, proved=both, method="z3",
-                    reason=f"{out.reason} (collision-free proved for {both} steps: z3 {out.depth}, intervals {k_iv})")
+                    reason=f"{out.reason} (collision-free proved for {both} steps: z3 {out.depth}, "
+                           f"intervals and paving {k_iv}){paving_note}")
     assert out.model is not None
     cex = _cex_from_model(ts, out.model, out.hit)
     rep = replayed(cex)

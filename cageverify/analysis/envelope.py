@@ -151,8 +151,9 @@ class EnvelopeGrid:
                             half_widths=tuple(Fraction(x) for x in doc["half_widths"]))  # type: ignore[arg-type]
 
 
-#: the envelope's BMC defaults: a small z3 budget per cell (the grid must fit in minutes)
-ENVELOPE_CONFIG = BmcConfig(timeout_s=0.75)
+#: the envelope's BMC defaults: small paving and z3 budgets and 512 random adversaries per
+#: cell (the grid must fit in minutes)
+ENVELOPE_CONFIG = BmcConfig(timeout_s=0.25, paving_timeout_s=0.75, search_candidates=512)
 
 
 @dataclass(frozen=True)
@@ -377,6 +378,52 @@ def _finish(res: EnvelopeResult, out: Path | None, cex_root: str | None, *, writ
     return replace(res, files={**res.files, "json": str(path)})
 
 
+# ------------------------------------------------------------------ standstill
+
+#: the standstill query: host and lead at rest, this gap [m], this many steps (30 s)
+STANDSTILL_GAP_M = (Fraction(2), Fraction(3))
+STANDSTILL_STEPS = 750
+
+
+def standstill(spec: CageSpec, frictions: Sequence[Fraction], *, params: VehicleParams | None = None,
+               out_dir: str | Path | None = None, config: BmcConfig | None = None) -> list[dict[str, Any]]:
+    """Per friction: can a policy drive a host at rest into a lead at rest 2-3 m ahead
+    within 30 s? A TH/TTC cage sees TH = TTC = +inf at rest and brakes nothing, so this
+    is where such a cage is weakest; a grid of moving states never asks it. Every
+    counterexample is replayed (by :func:`bmc`) and written to ``out_dir/standstill/mu*``;
+    ``out_dir/standstill.json`` gets the rows."""
+    p = params or VehicleParams()
+    cfg = replace(config or BmcConfig(), horizon_steps=STANDSTILL_STEPS)
+    box = InitialBox(v_host_mps=(Fraction(0), Fraction(0)), gap_m=STANDSTILL_GAP_M,
+                     closing_mps=(Fraction(0), Fraction(0)))
+    rows: list[dict[str, Any]] = []
+    for mu in frictions:
+        folder = None if out_dir is None else Path(out_dir) / "standstill" / f"mu{_fmt(mu)}"
+        r = bmc(spec, box, mu, lead=LeadBounds(), params=p, config=cfg, replay_dir=None)
+        if r.counterexample is not None and folder is not None:
+            write_counterexample(r.counterexample, folder)
+        cex = r.counterexample
+        rows.append({"friction": str(mu), "gap_m": [str(x) for x in STANDSTILL_GAP_M],
+                     "horizon_steps": STANDSTILL_STEPS, "verdict": r.verdict.value, "method": r.method,
+                     "proved_steps": r.proved_steps, "seconds": round(r.seconds, 3), "reason": r.reason,
+                     "collision_step": None if cex is None else cex.steps,
+                     "source": None if cex is None else cex.source,
+                     "files": None if cex is None or folder is None else str(folder)})
+    if out_dir is not None:
+        atomic_write_text(Path(out_dir) / "standstill.json", json.dumps(rows, indent=1) + "\n")
+    return rows
+
+
+def render_standstill(rows: Sequence[Mapping[str, Any]], dt_s: Fraction = Fraction(1, 25)) -> str:
+    lines = [f"standstill: host and lead at rest, gap {rows[0]['gap_m'][0]}-{rows[0]['gap_m'][1]} m, "
+             f"{rows[0]['horizon_steps'] * float(dt_s):g} s, any policy" if rows else "standstill: not run"]
+    for r in rows:
+        when = "" if r["collision_step"] is None else f", contact after {r['collision_step'] * float(dt_s):.2f} s"
+        how = f" ({r['source']})" if r["source"] else (f" ({r['reason']})" if r["reason"] else "")
+        lines.append(f"  mu {float(Fraction(r['friction'])):g}: {r['verdict']} by {r['method']}{when}{how}")
+    return "\n".join(lines) + "\n"
+
+
 # ------------------------------------------------------------------ rendering
 
 
@@ -395,7 +442,8 @@ def render_summary(result: EnvelopeResult) -> str:
     lines = [
         f"envelope of {result.spec_name}: {len(result.cells)} {cell_word}",
         f"horizon {n} steps ({n * dt:g} s), lead acceleration in [-decel, {_fmt(g.lead_a_max_mps2)}] m/s^2, "
-        f"z3 budget {result.config.timeout_s:g} s per cell",
+        f"per cell: {result.config.search_candidates} random adversaries, paving {result.config.paving_timeout_s:g} s, "
+        f"z3 {result.config.timeout_s:g} s",
         "",
         f" {'mu':>5} {'decel':>6} {'proved':>7} {'refuted':>8} {'unknown':>8} {'error':>6}   earliest collision [s]",
     ]
@@ -475,5 +523,5 @@ def plot_envelope(result: EnvelopeResult, path: str | Path) -> Path:
     return save_figure(fig, path)
 
 
-__all__ = ["ENVELOPE_CONFIG", "EnvelopeCell", "EnvelopeGrid", "EnvelopeResult", "envelope_digest",
-           "plot_envelope", "render_summary", "run_envelope"]
+__all__ = ["ENVELOPE_CONFIG", "STANDSTILL_GAP_M", "STANDSTILL_STEPS", "EnvelopeCell", "EnvelopeGrid", "EnvelopeResult",
+           "envelope_digest", "plot_envelope", "render_standstill", "render_summary", "run_envelope", "standstill"]
