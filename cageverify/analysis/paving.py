@@ -47,8 +47,8 @@ speed with case splits on the stop clamp, for a host that comes to rest and may
 crawl off again (at rest TH = TTC = +inf, so a TH/TTC cage brakes nothing there
 and the union has to follow the crawl). Measured on this machine
 (``bench/bench_bmc.py``): the full-braking toy cage over a box of states to
-the horizon where both vehicles have stopped (107 steps) in about 3 s, and
-over 10 s (250 steps) from a point in about 8 s; the paper's cages are not
+the horizon where both vehicles have stopped (107 steps) in about 3.5 s, and
+over 10 s (250 steps) from a point in about 5 s; the paper's cages are not
 proved for a whole grid cell within the envelope's budget.
 """
 
@@ -82,7 +82,7 @@ GRIDS: dict[str, tuple[tuple[Any, ...], ...]] = {
     "creep": (("geo", 1.0, 0.1), ("geo", 1.0, 0.1), ("lin", 1.0), ("geo", 1.0, 0.1)),
 }
 #: what :func:`prove` tries, in order, until one proves the horizon: (grid, resolution, case depth)
-PORTFOLIO: tuple[tuple[str, float, int], ...] = (("fast", 4.0, 0), ("creep", 4.0, 1), ("creep", 2.0, 1))
+PORTFOLIO: tuple[tuple[str, float, int], ...] = (("fast", 8.0, 0), ("fast", 4.0, 0), ("creep", 4.0, 1), ("creep", 2.0, 1))
 
 
 def _grid_coords(x: Arr, grid: Sequence[tuple[Any, ...]], resolution: float) -> Arr:
