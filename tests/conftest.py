@@ -187,6 +187,27 @@ def clean() -> CageSpec:
     return specmod.load(CLEAN_SPEC)
 
 
+TOY_DIR = SPECS_DIR / "toy"
+
+
+@pytest.fixture(scope="session")
+def full_brake() -> CageSpec:
+    """Toy cage: brakes fully (1.0) for TH <= 10 s (the BMC known answers)."""
+    return specmod.load(TOY_DIR / "full_brake_below_10s.toml")
+
+
+@pytest.fixture(scope="session")
+def never_brake() -> CageSpec:
+    """Toy cage: never brakes."""
+    return specmod.load(TOY_DIR / "never_brake.toml")
+
+
+@pytest.fixture(scope="session")
+def always_brake() -> CageSpec:
+    """Toy cage: brakes fully everywhere, at rest too."""
+    return specmod.load(TOY_DIR / "always_brake.toml")
+
+
 def write_spec(directory: Path, text: str | bytes, name: str = "spec.toml") -> Path:
     """Write spec text (or raw bytes) to a file and return its path."""
     path = directory / name

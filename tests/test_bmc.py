@@ -46,21 +46,6 @@ P = VehicleParams()
 MU_G = MU * P.gravity_mps2  # 7.848 m/s^2
 
 
-@pytest.fixture(scope="module")
-def full_brake() -> specmod.CageSpec:
-    return specmod.load(TOY / "full_brake_below_10s.toml")
-
-
-@pytest.fixture(scope="module")
-def never_brake() -> specmod.CageSpec:
-    return specmod.load(TOY / "never_brake.toml")
-
-
-@pytest.fixture(scope="module")
-def always_brake() -> specmod.CageSpec:
-    return specmod.load(TOY / "always_brake.toml")
-
-
 class _ExactWithInf(ExactOps):
     def posinf(self) -> float:
         return float("inf")

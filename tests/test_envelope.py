@@ -34,16 +34,6 @@ TOY = SPECS_DIR / "toy"
 CFG = BmcConfig(horizon_steps=40, timeout_s=0.5)
 
 
-@pytest.fixture(scope="module")
-def never_brake() -> specmod.CageSpec:
-    return specmod.load(TOY / "never_brake.toml")
-
-
-@pytest.fixture(scope="module")
-def full_brake() -> specmod.CageSpec:
-    return specmod.load(TOY / "full_brake_below_10s.toml")
-
-
 def refuting_grid() -> EnvelopeGrid:
     """4 cells, all colliding for the never-braking cage: 1-2 s headway at 20-25 m/s,
     closing 2 m/s, the lead braking at 6 m/s^2 (or harder, capped at mu g)."""

@@ -22,34 +22,12 @@ from cageverify.analysis import bmc, paving
 from cageverify.analysis.bmc import STATE, BmcConfig, InitialBox, LeadBounds, TransitionSystem
 from cageverify.prover.engine import Verdict
 from cageverify.sim.dynamics import VehicleParams
-from tests.conftest import BUNDLED_SPEC, SPECS_DIR
 from tests.test_bmc import exact_step
 
-TOY = SPECS_DIR / "toy"
 P = VehicleParams()
 MU = Fraction(4, 5)
 FULL_BOX = InitialBox(v_host_mps=(Fraction(20), Fraction(25)), time_headway_s=(Fraction(3, 2), Fraction(2)),
                       closing_mps=(Fraction(0), Fraction(2)))
-
-
-@pytest.fixture(scope="module")
-def full_brake() -> specmod.CageSpec:
-    return specmod.load(TOY / "full_brake_below_10s.toml")
-
-
-@pytest.fixture(scope="module")
-def never_brake() -> specmod.CageSpec:
-    return specmod.load(TOY / "never_brake.toml")
-
-
-@pytest.fixture(scope="module")
-def always_brake() -> specmod.CageSpec:
-    return specmod.load(TOY / "always_brake.toml")
-
-
-@pytest.fixture(scope="module")
-def bundled() -> specmod.CageSpec:
-    return specmod.load(BUNDLED_SPEC)
 
 
 def _enclose(spec: specmod.CageSpec, mu: Fraction, lo: list[float], hi: list[float],

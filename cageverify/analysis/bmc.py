@@ -201,7 +201,7 @@ def search_falsify(spec: CageSpec, box: InitialBox, friction: Fraction, *, lead:
     piecewise constant over random stretches of 3-60 steps (a_min, 0, a_max or uniform
     in between), the policy at full throttle or, for a third of the candidates,
     piecewise constant too. Seeded: the same query and seed try the same candidates.
-    Returns the earliest collision found, or None."""
+    Returns the earliest collision of the first batch that has one, or None."""
     lb = lead or LeadBounds()
     p = params or VehicleParams()
     n = horizon_steps
@@ -212,7 +212,6 @@ def search_falsify(spec: CageSpec, box: InitialBox, friction: Fraction, *, lead:
     a_min, a_max = float(lb.a_min_mps2), float(lb.a_max_mps2)
     gap_pair = box.gap_m if box.gap_m is not None else box.time_headway_s
     assert gap_pair is not None
-    best: tuple[int, Counterexample] | None = None
     for start in range(0, candidates, width):
         m = min(width, candidates - start)
         states = []
@@ -256,13 +255,10 @@ def search_falsify(spec: CageSpec, box: InitialBox, friction: Fraction, *, lead:
         if found:
             steps, r = min(found)
             g, v, vl, a = states[r]
-            cex = Counterexample(g, v, vl, a, float(friction), tuple(float(x) for x in act_seq[r, :steps]),
-                                 tuple(float(x) for x in lead_seq[r, :steps]),
-                                 f"random search (seed {seed}, candidate {start + r} of {candidates})", dt)
-            if best is None or steps < best[0]:
-                best = (steps, cex)
-            break  # the first batch with a collision is enough
-    return None if best is None else best[1]
+            return Counterexample(g, v, vl, a, float(friction), tuple(float(x) for x in act_seq[r, :steps]),
+                                  tuple(float(x) for x in lead_seq[r, :steps]),
+                                  f"random search (seed {seed}, candidate {start + r} of {candidates})", dt)
+    return None
 
 
 def query_seed(spec: CageSpec, box: InitialBox, friction: Fraction, lead: LeadBounds) -> int:

@@ -65,7 +65,7 @@ from typing import Any
 
 import numpy as np
 
-from cageverify.analysis.bmc import STATE, InitialBox, Interval, StepGraph
+from cageverify.analysis.bmc import STATE, InitialBox, Interval, StepGraph, _dependents
 from cageverify.errors import InternalError
 
 _INF = math.inf
@@ -243,22 +243,11 @@ class BatchGraph:
         self.fforms = {k: {a: float(c) for a, c in f.items()} for k, f in forms.items()}
         self.fconsts = {k: float(c) for k, c in consts.items()}
         self._diffs: dict[tuple[int, int], _Linear] = {}
-        self._dep: dict[int, frozenset[int]] = {}
         self._anc: dict[int, frozenset[int]] = {}
         self.guard_conditions = sorted({nodes[i].args[0] for i in g.guards})
         self.case_depth = _CASE_DEPTH
 
     # ------------------------------------------------------------ structure
-    def dependents(self, x: int) -> frozenset[int]:
-        got = self._dep.get(x)
-        if got is None:
-            d = {x}
-            for i in self.g.order:
-                if i > x and any(a in d for a in self.g.nodes[i].args):
-                    d.add(i)
-            got = self._dep[x] = frozenset(d)
-        return got
-
     def ancestors(self, x: int) -> frozenset[int]:
         got = self._anc.get(x)
         if got is None:
@@ -520,7 +509,7 @@ class BatchGraph:
                 local.pop(("sel", k), None)
             region: set[int] = set()
             for k in env:
-                region |= self.dependents(k)
+                region |= _dependents(self.g, k)
             order = [j for j in self.g.order if j in region and j in self.ancestors(branch)]
             self._run(order, local, m, frozenset(env))
             gl, gh = local[branch]
