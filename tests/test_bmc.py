@@ -213,7 +213,7 @@ def test_z3_refutes_a_short_collision_on_its_own(never_brake: specmod.CageSpec) 
     2 / 5 = 0.4 s = 10 steps, asked at step 12. z3's model replays in the simulator."""
     box = InitialBox.point(gap_m=2, v_host_mps=25, v_lead_mps=20)
     r = bmc.bmc(never_brake, box, MU, config=BmcConfig(horizon_steps=12, falsify=False, use_intervals=False,
-                                                      check_every=12, timeout_s=15))
+                                                      paving_timeout_s=0, check_every=12, timeout_s=15))
     assert r.verdict is Verdict.REFUTED and r.method == "z3", r.reason
     cex = r.counterexample
     assert cex is not None and cex.steps <= 12 and cex.source == "z3"
