@@ -60,8 +60,8 @@ def main() -> None:
         wall = statistics.median(s for s, _ in runs)
         r = runs[0][1]
         t = time.perf_counter()
-        z = bmc.bmc(spec, box, mu, lead=lead, config=BmcConfig(horizon_steps=n, falsify=False, paving_timeout_s=0,
-                                                                timeout_s=10.0))
+        z = bmc.bmc(spec, box, mu, lead=lead, config=BmcConfig(horizon_steps=n, falsify=False, paving_budget=0,
+                                                                z3_rlimit=10_000_000))
         zwall = time.perf_counter() - t
         print(f"\n{name}")
         print(f"  pipeline: {r.verdict.value} by {r.method}, {r.proved_steps}/{n} steps proved, "

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+import hashlib
 import os
 import tempfile
 from pathlib import Path
@@ -29,3 +31,18 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> None:
 
 def atomic_write_text(path: str | Path, text: str) -> None:
     atomic_write_bytes(path, text.encode("utf-8"))
+
+
+@functools.cache
+def package_digest(exclude: tuple[str, ...] = ()) -> str:
+    """SHA-256 of cageverify's own source (``*.py`` and bundled ``*.toml``), leaving out the
+    paths under the package that start with one of ``exclude``: a cached result of other
+    code is never reused."""
+    root = Path(__file__).resolve().parent
+    h = hashlib.sha256()
+    for p in sorted([*root.rglob("*.py"), *root.rglob("*.toml")]):
+        rel = p.relative_to(root).as_posix()
+        if rel.startswith(exclude) or "__pycache__" in rel:
+            continue
+        h.update(rel.encode() + b"\0" + p.read_bytes() + b"\0")
+    return h.hexdigest()

@@ -28,7 +28,9 @@ wrong with it.
 from __future__ import annotations
 
 import enum
+import functools
 import hashlib
+import json
 import re
 import tomllib
 from collections.abc import Mapping
@@ -85,6 +87,18 @@ class CageSpec:
     cages: tuple[Cage, ...]
     source: str  # file the spec came from, for messages
     sha256: str  # of the file's bytes: what a reviewer re-checks with sha256sum
+
+    @functools.cached_property
+    def content_digest(self) -> str:
+        """SHA-256 of what the rules evaluate (every cage's name, metric, ``above`` and
+        segments, as exact fractions), independent of the file, its name and its
+        formatting. Every cache of a value computed from the cages is keyed by this,
+        never by ``sha256`` or ``name``: a spec built in code (``dataclasses.replace``)
+        keeps the file's ``sha256`` but not its cages."""
+        doc = [{"name": c.name, "metric": c.metric.value, "above": str(c.above),
+                "segments": [[str(s.upto), str(s.slope), str(s.intercept)] for s in c.segments]}
+               for c in self.cages]
+        return hashlib.sha256(json.dumps(doc, separators=(",", ":")).encode()).hexdigest()
 
     def cage(self, name: str) -> Cage:
         for c in self.cages:

@@ -161,7 +161,8 @@ def test_full_braking_cage_is_proved_for_a_box(full_brake: specmod.CageSpec) -> 
     box = InitialBox(v_host_mps=(Fraction(20), Fraction(25)), time_headway_s=(Fraction(3, 2), Fraction(2)),
                      closing_mps=(Fraction(0), Fraction(2)))
     for cfg in (BmcConfig(horizon_steps=40),
-                BmcConfig(horizon_steps=40, use_intervals=False, falsify=False, paving_timeout_s=0, timeout_s=20)):
+                BmcConfig(horizon_steps=40, use_intervals=False, falsify=False, paving_budget=0,
+                          z3_rlimit=200_000_000)):
         r = bmc.bmc(full_brake, box, MU, config=cfg)
         assert r.verdict is Verdict.PROVED, r.reason
         assert r.proved_steps == 40 and r.counterexample is None
@@ -213,7 +214,8 @@ def test_z3_refutes_a_short_collision_on_its_own(never_brake: specmod.CageSpec) 
     2 / 5 = 0.4 s = 10 steps, asked at step 12. z3's model replays in the simulator."""
     box = InitialBox.point(gap_m=2, v_host_mps=25, v_lead_mps=20)
     r = bmc.bmc(never_brake, box, MU, config=BmcConfig(horizon_steps=12, falsify=False, use_intervals=False,
-                                                      paving_timeout_s=0, check_every=12, timeout_s=15))
+                                                      paving_budget=0, check_every=12,
+                                                      z3_rlimit=200_000_000))
     assert r.verdict is Verdict.REFUTED and r.method == "z3", r.reason
     cex = r.counterexample
     assert cex is not None and cex.steps <= 12 and cex.source == "z3"

@@ -31,7 +31,7 @@ from cageverify.sim.rollout import rollout
 from tests.conftest import SPECS_DIR
 
 TOY = SPECS_DIR / "toy"
-CFG = BmcConfig(horizon_steps=40, timeout_s=0.5)
+CFG = BmcConfig(horizon_steps=40, z3_rlimit=500_000)
 
 
 def refuting_grid() -> EnvelopeGrid:
@@ -81,7 +81,7 @@ def test_digest_covers_what_the_result_depends_on(never_brake: specmod.CageSpec,
     d = envelope_digest(never_brake, g, CFG, p)
     assert d == envelope_digest(never_brake, refuting_grid(), CFG, VehicleParams())
     assert d != envelope_digest(full_brake, g, CFG, p)
-    assert d != envelope_digest(never_brake, g, BmcConfig(horizon_steps=41, timeout_s=0.5), p)
+    assert d != envelope_digest(never_brake, g, BmcConfig(horizon_steps=41, z3_rlimit=500_000), p)
     assert d != envelope_digest(never_brake, g, CFG, VehicleParams(mass_kg=Fraction(1600)))
     assert d != envelope_digest(never_brake, EnvelopeGrid(**{**refuting_grid().__dict__, "cells": "point"}), CFG, p)
 
@@ -128,7 +128,7 @@ def test_rerun_is_served_from_the_cache(never_brake: specmod.CageSpec, tmp_path)
         [c.to_json() | {"files": None, "seconds": 0} for c in first.cells]
     assert all((tmp_path / "o2" / "counterexamples" / f"cell{c.index:04d}" / "scenario.toml").is_file()
                for c in second.cells)  # files are written for a cached result too
-    other = run_envelope(never_brake, grid=refuting_grid(), config=BmcConfig(horizon_steps=41, timeout_s=0.5),
+    other = run_envelope(never_brake, grid=refuting_grid(), config=BmcConfig(horizon_steps=41, z3_rlimit=500_000),
                          cache_dir=tmp_path / "cache")
     assert not other.cached
 

@@ -11,7 +11,6 @@ proves a query that has a counterexample.
 from __future__ import annotations
 
 import random
-import time
 from fractions import Fraction
 
 import numpy as np
@@ -128,7 +127,7 @@ def test_full_braking_cage_proved_to_the_horizon_where_both_have_stopped(full_br
     by the paving alone (z3 is off), every step 1..107."""
     n = bmc.stopping_horizon_steps(Fraction(25), MU, LeadBounds())
     assert n == 107
-    r = bmc.bmc(full_brake, FULL_BOX, MU, config=BmcConfig(horizon_steps=n, use_z3=False, timeout_s=1))
+    r = bmc.bmc(full_brake, FULL_BOX, MU, config=BmcConfig(horizon_steps=n, use_z3=False))
     assert r.verdict is Verdict.PROVED, r.reason
     assert r.method == "paving" and r.proved_steps == n
     assert r.stats["paving"]["proved_steps"] == n
@@ -136,13 +135,13 @@ def test_full_braking_cage_proved_to_the_horizon_where_both_have_stopped(full_br
 
 def test_ten_seconds_at_25_hz_proved_within_the_default_budget(full_brake: specmod.CageSpec) -> None:
     """One query over 250 steps (10 s at 25 Hz) decided within the default budgets
-    (paving 6 s; its time is measured by bench/bench_bmc.py, never asserted here).
+    (a work budget of boxes; its time is measured by bench/bench_bmc.py, never asserted here).
     From 30 m/s at a 60 m gap, lead in [-3, 2] m/s^2, mu 0.8: the cage brakes fully
     from the first step (TH 2 s < 10 s), the host out-brakes the lead (7.85 against
     3 m/s^2), so the gap never closes. PROVED, by the paving."""
     box = InitialBox.point(gap_m=Fraction(60), v_host_mps=Fraction(30), v_lead_mps=Fraction(30))
     r = bmc.bmc(full_brake, box, MU, lead=LeadBounds(Fraction(-3), Fraction(2)),
-                config=BmcConfig(horizon_steps=250, paving_timeout_s=60))
+                config=BmcConfig(horizon_steps=250))
     assert r.verdict is Verdict.PROVED, r.reason
     assert r.method == "paving" and r.proved_steps == 250
 
@@ -153,7 +152,7 @@ def test_paving_never_proves_a_query_that_has_a_counterexample(never_brake: spec
     prove the 100 steps; and the steps they do prove end before the real collision."""
     box = InitialBox.point(gap_m=Fraction(30), v_host_mps=Fraction(25), v_lead_mps=Fraction(25))
     ts = TransitionSystem(never_brake, box, MU, config=BmcConfig(horizon_steps=100))
-    r = paving.prove(ts.graph, box, ts.input_enclosure, 100, deadline=time.perf_counter() + 5)
+    r = paving.prove(ts.graph, box, ts.input_enclosure, 100, budget=20_000)
     assert not r.proved
     cex = bmc.falsify(never_brake, box, MU, horizon_steps=100)
     assert cex is not None

@@ -146,6 +146,7 @@ from typing import Any
 import numpy as np
 import z3
 
+from cageverify.analysis.z3work import GUARD_REASON, BudgetedSolver
 from cageverify.errors import InputError, InternalError
 from cageverify.io import atomic_write_bytes, atomic_write_text
 from cageverify.ops import ExactOps, Z3Ops
@@ -263,7 +264,7 @@ def search_falsify(spec: CageSpec, box: InitialBox, friction: Fraction, *, lead:
 
 def query_seed(spec: CageSpec, box: InitialBox, friction: Fraction, lead: LeadBounds) -> int:
     """A seed for the random search fixed by the query itself (same query, same candidates)."""
-    doc = json.dumps({"spec": spec.sha256, "box": box.to_json(), "mu": str(friction),
+    doc = json.dumps({"spec": spec.content_digest, "box": box.to_json(), "mu": str(friction),
                       "lead": [str(lead.a_min_mps2), str(lead.a_max_mps2)]}, sort_keys=True)
     return int(hashlib.sha256(doc.encode()).hexdigest()[:8], 16)
 
@@ -383,14 +384,20 @@ class BmcConfig:
     horizon_steps: int = 250  # N [steps]; 250 = 10 s at 25 Hz
     check_every: int = 25  # [steps] check for a collision every this many steps (and at N)
     margin_m: Fraction = Fraction(1, 20)  # [m] first ask for gap <= -margin (robust replay)
-    timeout_s: float = 2.0  # [s] wall-clock budget for the z3 part of one query
+    z3_rlimit: int = 500_000  # [z3 resource units] work budget of the z3 part of one query (~2-5 s here)
     pwl_pieces: int = 4  # pieces of the piecewise-linear envelopes of v^2 and P / v
     grid_subdivisions: int = 2  # cells per cage segment for TH/TTC used as values
     falsify: bool = True  # try the obvious adversaries in the simulator first
     use_z3: bool = True  # False: falsifier and intervals only (fast screening)
     use_intervals: bool = True  # False: no interval-only proof (z3 must prove it)
     search_candidates: int = 1024  # random adversaries tried in the simulator after the obvious ones (0: none)
-    paving_timeout_s: float = 7.5  # [s] budget for the box-paving proof (0: not tried)
+    #: [work units: a box mapped through the step is 1, a pass over the graph 64] work budget
+    #: of the paving (0: not tried); 100000 is about 11 s on this project's 2-core machine
+    paving_budget: int = 100_000
+    #: [s] outer wall-clock guard of one query (None: none). A verdict it cuts short is
+    #: ``unknown`` for "wall-clock guard" and flagged not reproducible; the budgets above
+    #: count work, so every other verdict is the same on any machine under any load.
+    guard_s: float | None = None
 
     def __post_init__(self) -> None:
         if isinstance(self.horizon_steps, bool) or not isinstance(self.horizon_steps, int) or self.horizon_steps < 1:
@@ -402,18 +409,26 @@ class BmcConfig:
         object.__setattr__(self, "margin_m", _frac(self.margin_m, "margin_m"))
         if self.margin_m < 0:
             raise BmcInputError(None, "margin_m", "must not be negative")
-        if not (isinstance(self.timeout_s, int | float) and math.isfinite(self.timeout_s) and self.timeout_s > 0):
-            raise BmcInputError(None, "timeout_s", "must be a positive number of seconds")
+        for name, low in (("z3_rlimit", 1), ("paving_budget", 0)):
+            x = getattr(self, name)
+            if isinstance(x, bool) or not isinstance(x, int) or not low <= x <= 10**12:
+                raise BmcInputError(None, name, f"must be an integer in [{low}, 10^12]")
+        if self.guard_s is not None and not (isinstance(self.guard_s, int | float) and math.isfinite(self.guard_s)
+                                             and self.guard_s > 0):
+            raise BmcInputError(None, "guard_s", "must be a positive number of seconds, or None")
         if isinstance(self.search_candidates, bool) or not isinstance(self.search_candidates, int) \
                 or not 0 <= self.search_candidates <= 1_000_000:
             raise BmcInputError(None, "search_candidates", "must be an integer in [0, 1000000]")
-        if not (isinstance(self.paving_timeout_s, int | float) and math.isfinite(self.paving_timeout_s)
-                and self.paving_timeout_s >= 0):
-            raise BmcInputError(None, "paving_timeout_s", "must be a non-negative number of seconds")
         if not isinstance(self.pwl_pieces, int) or not 1 <= self.pwl_pieces <= 64:
             raise BmcInputError(None, "pwl_pieces", "must be an integer in [1, 64]")
         if not isinstance(self.grid_subdivisions, int) or not 1 <= self.grid_subdivisions <= 64:
             raise BmcInputError(None, "grid_subdivisions", "must be an integer in [1, 64]")
+
+
+def budget_json(cfg: BmcConfig) -> dict[str, Any]:
+    """The budgets that decide a verdict (work counts), and the outer guard if any."""
+    return {"z3_rlimit": cfg.z3_rlimit, "paving_boxes": cfg.paving_budget, "search_candidates": cfg.search_candidates,
+            "guard_s": cfg.guard_s}
 
 
 def check_friction(mu: object) -> Fraction:
@@ -602,20 +617,38 @@ class StepGraph:
     guards: Mapping[int, tuple[int, str, Fraction, bool]] = field(default_factory=dict)
     #: for each guarded x: the live nodes whose value depends on x
     depends: Mapping[int, frozenset[int]] = field(default_factory=dict)
+    #: tables derived from this graph alone (constants' enclosures, dependents, the
+    #: vectorised evaluator), memoised on the graph itself so they live and die with it
+    memo: dict[str, Any] = field(default_factory=dict, compare=False, repr=False)
 
 
+#: traced graphs, keyed by everything that determines them: the cages' content (never the
+#: file's hash or the spec's name), the vehicle parameters and the friction. Each graph
+#: carries its own derived tables (:attr:`StepGraph.memo`), so nothing derived from a graph
+#: is ever keyed by ``id()`` and outlives it.
 _GRAPHS: dict[tuple[str, str, Fraction], StepGraph] = {}
+_GRAPHS_MAX = 64
+
+
+def _params_key(params: VehicleParams) -> str:
+    return json.dumps(params.to_json(), sort_keys=True)
 
 
 def trace_step(spec: CageSpec, friction: Fraction, params: VehicleParams) -> StepGraph:
     """Record :func:`closed_loop` (cage on, scripted lead) at a fixed friction (memoised)."""
-    key = (spec.sha256 + spec.name, json.dumps(params.to_json(), sort_keys=True), Fraction(friction))
+    key = (spec.content_digest, _params_key(params), Fraction(friction))
     got = _GRAPHS.get(key)
     if got is None:
-        if len(_GRAPHS) > 64:
-            _GRAPHS.clear()
+        while len(_GRAPHS) >= _GRAPHS_MAX:  # drop the oldest (dicts keep insertion order)
+            del _GRAPHS[next(iter(_GRAPHS))]
         got = _GRAPHS[key] = _trace_step(spec, Fraction(friction), params)
     return got
+
+
+def clear_caches() -> None:
+    """Forget every memoised graph and simulator (tests compare against a cold start)."""
+    _GRAPHS.clear()
+    _ENVS.clear()
 
 
 def _trace_step(spec: CageSpec, friction: Fraction, params: VehicleParams) -> StepGraph:
@@ -699,6 +732,9 @@ def _subgraph(nodes: Sequence[_Node], root: int) -> list[int]:
     return sorted(seen)
 
 
+_POSITIVITY_RLIMIT = 200_000  # [z3 resource units] per denominator (a linear check, ~1e3 used)
+
+
 def _positive_denominators(nodes: Sequence[_Node], order: Sequence[int], ins: Sequence[int]) -> frozenset[int]:
     """Denominators of live divisions that are > 0 for *every* real input, proved by z3.
 
@@ -716,8 +752,9 @@ def _positive_denominators(nodes: Sequence[_Node], order: Sequence[int], ins: Se
         if any(nodes[j].op in ("mul", "div") for j in sub):
             continue  # keep the check linear and instant
         terms = _exact_z3(nodes, sub, leaves)
-        s = z3.SolverFor("QF_LRA")
-        s.set("timeout", 2000)
+        # a work budget, never seconds: the set decides the encoding, so it must not
+        # depend on how busy the machine is (a check that runs out only loses precision)
+        s = BudgetedSolver(_POSITIVITY_RLIMIT)
         s.add(z3.Not(terms[den] > 0))
         if s.check() == z3.unsat:
             out.add(den)
@@ -1020,24 +1057,16 @@ def _eval_refined(g: StepGraph, i: int, env: Mapping[int, Interval], base: Mappi
     return ev(i)
 
 
-_DEPENDENTS: dict[int, tuple[tuple[_Node, ...], dict[int, frozenset[int]]]] = {}
-
-
 def _dependents(g: StepGraph, x: int) -> frozenset[int]:
-    """The live nodes whose value depends on node x (x included), memoised per graph."""
-    key = id(g.nodes)
-    got = _DEPENDENTS.get(key)
-    if got is None or got[0] is not g.nodes:
-        if len(_DEPENDENTS) > 256:
-            _DEPENDENTS.clear()
-        got = _DEPENDENTS[key] = (g.nodes, {})
-    dep = got[1].get(x)
+    """The live nodes whose value depends on node x (x included), memoised on the graph."""
+    table: dict[int, frozenset[int]] = g.memo.setdefault("dependents", {})
+    dep = table.get(x)
     if dep is None:
         d = {x}
         for i in g.order:
             if i > x and any(a in d for a in g.nodes[i].args):
                 d.add(i)
-        dep = got[1][x] = frozenset(d)
+        dep = table[x] = frozenset(d)
     return dep
 
 
@@ -1140,16 +1169,12 @@ def _relational_where(g: StepGraph, i: int, base: Mapping[int, Any]) -> Interval
     return out
 
 
-_CONSTS: dict[int, tuple[dict[int, _Aff], dict[int, Any]]] = {}
-
-
 def _graph_consts(graph: StepGraph) -> tuple[dict[int, _Aff], dict[int, Any]]:
-    """The affine forms and enclosures of the graph's constants, computed once."""
-    key = id(graph.nodes)
-    got = _CONSTS.get(key)
-    if got is None or len(_CONSTS) > 256:
-        if got is None and len(_CONSTS) > 256:
-            _CONSTS.clear()
+    """The affine forms and enclosures of the graph's constants, computed once per graph
+    and kept on it (a table keyed by ``id()`` handed a dead graph's constants to a new
+    graph whose tuple got the same address: another friction's mu g, a false proof)."""
+    got: tuple[dict[int, _Aff], dict[int, Any]] | None = graph.memo.get("consts")
+    if got is None:
         aff: dict[int, _Aff] = {}
         out: dict[int, Any] = {}
         for i in graph.order:
@@ -1161,8 +1186,7 @@ def _graph_consts(graph: StepGraph) -> tuple[dict[int, _Aff], dict[int, Any]]:
                     assert isinstance(n.value, Fraction)
                     aff[i] = _Aff.const(n.value)
                     out[i] = Interval.of(n.value)
-        got = (aff, out)
-        _CONSTS[key] = got
+        got = graph.memo["consts"] = (aff, out)
     return got
 
 
@@ -1809,11 +1833,26 @@ class ReplayReport:
 
 def certify_collision(spec: CageSpec, cex: Counterexample, params: VehicleParams | None = None) -> bool | None:
     """Whether the *exact real-arithmetic* model collides under the counterexample's
-    inputs (taken as the exact rationals of its floats): True if interval
-    re-simulation (outward rounding) finds a step whose gap is surely <= 0 before
-    any step could undecide it, False if every gap is surely > 0, None if undecided."""
+    inputs (taken as the exact rationals of its floats): True if the exact re-simulation
+    (:mod:`cageverify.analysis.certify`, exact rational affine forms over the same traced
+    step, the clamps exact) finds a step whose gap is surely <= 0, False if every gap is
+    surely > 0, None if undecided."""
+    from cageverify.analysis.certify import certify_run
+
     p = params or VehicleParams()
     g = trace_step(spec, check_friction(Fraction(cex.friction)), p)
+    fast = _certify_intervals(g, cex)
+    if fast is not None:  # the float enclosures are sound too, and 100x faster; exact forms where they straddle
+        return fast
+    initial = [Fraction(cex.gap_m), Fraction(cex.v_host_mps), Fraction(cex.a_host_mps2), Fraction(cex.v_lead_mps)]
+    got, _step = certify_run(g, initial, [Fraction(x) for x in cex.actions],
+                             [Fraction(x) for x in cex.lead_accels_mps2])
+    return got
+
+
+def _certify_intervals(g: StepGraph, cex: Counterexample) -> bool | None:
+    """The same question in outward-rounded float affine arithmetic (sound, fast, but
+    undecided where a clamp is straddled by rounding, e.g. a host exactly at rest)."""
     st = {"gap": Interval.of(Fraction(cex.gap_m)), "v": Interval.of(Fraction(cex.v_host_mps)),
           "a": Interval.of(Fraction(cex.a_host_mps2)), "v_lead": Interval.of(Fraction(cex.v_lead_mps))}
     surely_safe = True
@@ -1880,6 +1919,25 @@ class BmcResult:
     dt_s: Fraction
     stopped_at_horizon: bool | None = None
     stats: Mapping[str, Any] = field(default_factory=dict)
+    #: False when the wall-clock guard cut the verdict short: another run may answer otherwise
+    reproducible: bool = True
+    budget: Mapping[str, Any] = field(default_factory=dict)  # the work budgets it ran under
+    work: Mapping[str, int] = field(default_factory=dict)  # the work it spent (boxes, z3 units)
+
+    @property
+    def refutation_model(self) -> str | None:
+        """For a refutation: "exact" when the exact real-arithmetic model (the one proofs are
+        about) is certified to collide too, "float64" when only the simulator is known to."""
+        if self.verdict is not Verdict.REFUTED:
+            return None
+        return "exact" if self.replay is not None and self.replay.certified is True else "float64"
+
+    @property
+    def label(self) -> str:
+        """The verdict as shown: a refutation names its model unless it is the exact one."""
+        if self.refutation_model == "float64":
+            return "refuted (float64 only)"
+        return self.verdict.value
 
     @property
     def statement(self) -> str:
@@ -1896,8 +1954,12 @@ class BmcResult:
         if self.verdict is Verdict.REFUTED:
             cex = self.counterexample
             assert cex is not None
-            return (f"refuted: a state in the box and adversary sequences that collide after {cex.steps} steps "
-                    f"in the float64 simulator (exact-real collision certified: {self.replay.certified if self.replay else None}).")
+            if self.refutation_model == "exact":
+                return (f"refuted: a state in the box and adversary sequences that collide after {cex.steps} steps, "
+                        f"in the float64 simulator and (certified) in the exact real-arithmetic model.")
+            return (f"refuted in the float64 simulator only: a state in the box and adversary sequences that "
+                    f"collide there after {cex.steps} steps; whether the exact real-arithmetic model (the one "
+                    f"proofs are about) collides too is undecided.")
         if self.verdict is Verdict.UNKNOWN:
             return f"unknown: no collision at steps 1..{self.proved_steps} is proved; {self.reason}"
         return f"error: {self.reason}"
@@ -1909,6 +1971,8 @@ class BmcResult:
             "lead": {"a_min_mps2": str(self.lead.a_min_mps2), "a_max_mps2": str(self.lead.a_max_mps2)},
             "box": self.box.to_json(), "method": self.method, "reason": self.reason,
             "seconds": round(self.seconds, 4), "stopped_at_horizon": self.stopped_at_horizon,
+            "refutation_model": self.refutation_model, "reproducible": self.reproducible,
+            "budget": dict(self.budget), "work": dict(self.work),
             "statement": self.statement, "stats": dict(self.stats),
             "counterexample": None if self.counterexample is None else self.counterexample.to_json(),
             "replay": None if self.replay is None else self.replay.to_json(),
@@ -1916,6 +1980,8 @@ class BmcResult:
 
 
 def _model_frac(m: z3.ModelRef, t: z3.ExprRef) -> Fraction:
+    if t.ctx != m.ctx:  # the model comes from a solver in its own context (z3work)
+        t = t.translate(m.ctx)
     val = m.eval(t, model_completion=True)
     if z3.is_rational_value(val):
         return Fraction(val.numerator_as_long(), val.denominator_as_long())
@@ -1963,16 +2029,19 @@ class _Outcome:
     margin: Fraction = Fraction(0)
     reason: str | None = None
     stopped: bool | None = None
+    guard_hit: bool = False  # the wall-clock guard cut it short (not reproducible)
+    rlimit_used: int = 0  # z3 resource units spent
 
 
-def decide(ts: TransitionSystem, *, deadline: float, proved_upto: int = 0) -> _Outcome:
+def decide(ts: TransitionSystem, *, guard_deadline: float | None = None, proved_upto: int = 0) -> _Outcome:
     """Unroll incrementally; every ``check_every`` steps ask, inside push/pop, for a
     collision in the new window, first with the margin, then at gap <= 0. Steps
     1..``proved_upto`` are already proved collision-free (by intervals or paving):
-    their windows are not asked, and their gap > 0 is asserted as a fact."""
+    their windows are not asked, and their gap > 0 is asserted as a fact. All checks
+    share ``config.z3_rlimit`` units, in a solver of their own context (z3work)."""
     cfg = ts.config
     n_steps = cfg.horizon_steps
-    s = z3.SolverFor("QF_LRA")
+    s = BudgetedSolver(cfg.z3_rlimit, guard_deadline=guard_deadline)
     s.add(*ts.init())
     last = 0
     margins = [cfg.margin_m] + ([Fraction(0)] if cfg.margin_m > 0 else [])
@@ -1990,10 +2059,6 @@ def decide(ts: TransitionSystem, *, deadline: float, proved_upto: int = 0) -> _O
             last = depth  # intervals alone prove these steps collision-free
             continue
         for margin in margins:
-            left = deadline - time.perf_counter()
-            if left <= 0:
-                return _Outcome("unknown", last, reason=f"timeout after proving {last} steps")
-            s.set("timeout", max(1, int(left * 1000)))
             s.push()
             s.add(z3.Or(*[ts.bad(j, margin) for j in window]))
             r = s.check()
@@ -2001,27 +2066,22 @@ def decide(ts: TransitionSystem, *, deadline: float, proved_upto: int = 0) -> _O
                 m = s.model()
                 hit = next(j for j in window if _model_frac(m, _var("gap", j)) <= -margin)
                 s.pop()
-                return _Outcome("sat", last, model=m, hit=hit, margin=margin)
-            reason = s.reason_unknown() if r == z3.unknown else None
+                return _Outcome("sat", last, model=m, hit=hit, margin=margin, rlimit_used=s.used)
             s.pop()
             if r == z3.unknown:
-                why = "timeout" if reason in ("timeout", "canceled") else f"z3 says unknown ({reason})"
-                return _Outcome("unknown", last, reason=f"{why} after proving {last} steps")
+                return _Outcome("unknown", last, reason=f"{s.reason} after proving {last} steps",
+                                guard_hit=s.guard_hit, rlimit_used=s.used)
         s.add(*[_var("gap", j) > 0 for j in window])  # proved: keep as facts
         last = depth
     stopped: bool | None = False
     if ts.lead.a_max_mps2 <= 0:
-        left = deadline - time.perf_counter()
-        if left > 0:
-            s.set("timeout", max(1, int(left * 1000)))
-            s.push()
-            s.add(z3.Or(_var("v", n_steps) > 0, _var("v_lead", n_steps) > 0))
-            r = s.check()
-            stopped = True if r == z3.unsat else (False if r == z3.sat else None)
-            s.pop()
-        else:
-            stopped = None
-    return _Outcome("proved", n_steps, stopped=stopped)
+        s.push()
+        s.add(z3.Or(_var("v", n_steps) > 0, _var("v_lead", n_steps) > 0))
+        r = s.check()
+        stopped = True if r == z3.unsat else (False if r == z3.sat else None)
+        s.pop()
+    # a guard that cut the (optional) stopped check short leaves the proof itself intact
+    return _Outcome("proved", n_steps, stopped=stopped, rlimit_used=s.used)
 
 
 def _cex_from_model(ts: TransitionSystem, m: z3.ModelRef, hit: int) -> Counterexample:
@@ -2040,15 +2100,19 @@ def _cex_from_model(ts: TransitionSystem, m: z3.ModelRef, hit: int) -> Counterex
 # ================================================================= the falsifier
 
 
+#: simulators of the falsifiers, keyed by the cages' content (not the file's hash), the
+#: vehicle parameters and the batch width
 _ENVS: dict[tuple[str, str, int], Any] = {}
 
 
 def _env(spec: CageSpec, params: VehicleParams, n: int) -> Any:
     from cageverify.sim.vector import SimConfig, VectorFollowing
 
-    key = (spec.sha256, json.dumps(params.to_json(), sort_keys=True), n)
+    key = (spec.content_digest, _params_key(params), n)
     env = _ENVS.get(key)
     if env is None:
+        while len(_ENVS) >= _GRAPHS_MAX:
+            del _ENVS[next(iter(_ENVS))]
         env = VectorFollowing(n, spec, cage_enabled=True, config=SimConfig(vehicle=params))
         _ENVS[key] = env
     return env
@@ -2136,17 +2200,20 @@ def bmc(spec: CageSpec, box: InitialBox, friction: object, *, lead: LeadBounds |
     lb = lead or LeadBounds()
     p = params or VehicleParams()
     mu = check_friction(friction)
+    guard = None if cfg.guard_s is None else start + cfg.guard_s
     ts = TransitionSystem(spec, box, mu, lead=lb, params=p, config=cfg)
     n = cfg.horizon_steps
     base = {"box": box, "friction": mu, "lead": lb, "dt_s": p.dt_s, "horizon_steps": n}
+    work: dict[str, int] = {}
 
     def done(verdict: Verdict, *, proved: int, method: str, cex: Counterexample | None = None,
              rep: ReplayReport | None = None, reason: str | None = None, stopped: bool | None = None,
-             extra: Mapping[str, Any] | None = None) -> BmcResult:
+             extra: Mapping[str, Any] | None = None, guard_hit: bool = False) -> BmcResult:
         stats = {**ts.encoder.stats.to_json(), **(extra or {})}
         return BmcResult(verdict, proved_steps=proved, counterexample=cex, replay=rep, reason=reason,
                          method=method, seconds=time.perf_counter() - start, stopped_at_horizon=stopped,
-                         stats=stats, **base)  # type: ignore[arg-type]
+                         stats=stats, reproducible=not guard_hit, budget=budget_json(cfg), work=dict(work),
+                         **base)  # type: ignore[arg-type]
 
     def replayed(cex: Counterexample) -> ReplayReport:
         if replay_dir is not None:
@@ -2174,25 +2241,30 @@ def bmc(spec: CageSpec, box: InitialBox, friction: object, *, lead: LeadBounds |
             return done(Verdict.ERROR, proved=0, method="search", cex=cex, rep=rep,
                         reason=f"the random search's collision does not replay: {rep.reason}")
     paving_note = ""
-    if cfg.paving_timeout_s > 0:
+    if cfg.paving_budget > 0:
         from cageverify.analysis import paving
-        pav = paving.prove(ts.graph, box, ts.input_enclosure, n, deadline=time.perf_counter() + cfg.paving_timeout_s)
+        pav = paving.prove(ts.graph, box, ts.input_enclosure, n, budget=cfg.paving_budget, guard_deadline=guard)
+        work["paving_boxes"] = pav.evaluations
         extra_pav = {"paving": pav.to_json()}
         if pav.proved:
             return done(Verdict.PROVED, proved=n, method="paving", stopped=False if lb.a_max_mps2 > 0 else None,
                         extra=extra_pav)
+        if pav.guard_hit:  # what the paving would have proved with more time is not known
+            return done(Verdict.UNKNOWN, proved=max(k_iv, pav.proved_steps), method="paving", extra=extra_pav,
+                        reason=f"{GUARD_REASON} ({cfg.guard_s:g} s) during the paving", guard_hit=True)
         k_iv = max(k_iv, pav.proved_steps)
         paving_note = f"; paving: {pav.reason}"
     if not cfg.use_z3:
         return done(Verdict.UNKNOWN, proved=k_iv, method="none",
                     reason=f"z3 not run; intervals and paving prove {k_iv} steps, the falsifiers found nothing"
                            f"{paving_note}")
-    out = decide(ts, deadline=time.perf_counter() + cfg.timeout_s, proved_upto=k_iv)
+    out = decide(ts, guard_deadline=guard, proved_upto=k_iv)
+    work["z3_rlimit"] = out.rlimit_used
     if out.kind == "proved":
         return done(Verdict.PROVED, proved=n, method="z3", stopped=out.stopped)
     if out.kind == "unknown":
         both = max(out.depth, k_iv)
-        return done(Verdict.UNKNOWN, proved=both, method="z3",
+        return done(Verdict.UNKNOWN, proved=both, method="z3", guard_hit=out.guard_hit,
                     reason=f"{out.reason} (collision-free proved for {both} steps: z3 {out.depth}, "
                            f"intervals and paving {k_iv}){paving_note}")
     assert out.model is not None
@@ -2324,6 +2396,10 @@ def stopping_candidate(friction: object, lead: LeadBounds | None = None, params:
         f"V = v + {t_l}*max(a + {mu_g}, 0) (0 at rest)", holds)
 
 
+#: [z3 resource units] default work budget of one induction check (all its checks together)
+INVARIANT_RLIMIT = 20_000_000
+
+
 @dataclass(frozen=True)
 class InvariantResult:
     verdict: Verdict
@@ -2333,6 +2409,9 @@ class InvariantResult:
     reason: str | None
     seconds: float
     counterexample: Mapping[str, str] | None = None  # exact state and inputs of a one-step violation
+    reproducible: bool = True  # False when the wall-clock guard cut it short
+    rlimit: int = INVARIANT_RLIMIT  # the z3 work budget it ran under
+    rlimit_used: int = 0
 
     @property
     def statement(self) -> str:
@@ -2349,17 +2428,20 @@ class InvariantResult:
         return {"verdict": self.verdict.value, "candidate": self.candidate, "description": self.description,
                 "friction": str(self.friction), "reason": self.reason, "seconds": round(self.seconds, 4),
                 "counterexample": None if self.counterexample is None else dict(self.counterexample),
-                "statement": self.statement}
+                "reproducible": self.reproducible, "budget": {"z3_rlimit": self.rlimit},
+                "work": {"z3_rlimit": self.rlimit_used}, "statement": self.statement}
 
 
-def _nra_solver() -> z3.Solver:
+def _nra_tactic(ctx: z3.Context) -> z3.Tactic:
     """nlsat after removing the if-then-else terms (max, min, where) the rules produce."""
-    return z3.Then("simplify", "propagate-values", "elim-term-ite", "simplify", "qfnra-nlsat").solver()
+    return z3.Then("simplify", "propagate-values", "elim-term-ite", "simplify", "qfnra-nlsat", ctx=ctx)
+
 
 
 def check_invariant(spec: CageSpec, candidate: InvariantCandidate, friction: object, *,
                     domain: InvariantDomain | None = None, lead: LeadBounds | None = None,
-                    params: VehicleParams | None = None, timeout_s: float = 30.0) -> InvariantResult:
+                    params: VehicleParams | None = None, rlimit: int = INVARIANT_RLIMIT,
+                    guard_s: float | None = None) -> InvariantResult:
     """One-step induction, exact (nonlinear real arithmetic, z3's nlsat): is
     I = candidate AND domain preserved by :func:`closed_loop` under every action and
     lead acceleration, and does I imply gap > 0? PROVED is unbounded: no collision
@@ -2380,7 +2462,8 @@ def check_invariant(spec: CageSpec, candidate: InvariantCandidate, friction: obj
 
     def done(verdict: Verdict, reason: str | None, cex: Mapping[str, str] | None = None) -> InvariantResult:
         return InvariantResult(verdict, candidate.name, candidate.description, mu, reason,
-                               time.perf_counter() - start, cex)
+                               time.perf_counter() - start, cex, reproducible=not solver.guard_hit,
+                               rlimit=rlimit, rlimit_used=solver.used)
 
     c = ops.const
     out = closed_loop(ops, spec, p, RewardParams(), s0["gap"], s0["v"], s0["a"], s0["v_lead"], u0["action"],
@@ -2389,26 +2472,23 @@ def check_invariant(spec: CageSpec, candidate: InvariantCandidate, friction: obj
     inputs = [u0["action"] >= -1, u0["action"] <= 1,
               u0["a_lead"] >= _q(lb.a_min_mps2), u0["a_lead"] <= _q(lb.a_max_mps2)]
     here = inv(ops, s0)
-    solver = _nra_solver()
-    solver.set("timeout", max(1, int(timeout_s * 1000)))
+    solver = BudgetedSolver(rlimit, guard_deadline=None if guard_s is None else start + guard_s,
+                            tactic=_nra_tactic)
     solver.add(here)
     r = solver.check()
     if r == z3.unsat:
         return done(Verdict.UNKNOWN, "vacuous: no state satisfies the candidate within the domain")
     if r == z3.unknown:
-        return done(Verdict.UNKNOWN, f"z3 says unknown on the premises ({solver.reason_unknown()})")
+        return done(Verdict.UNKNOWN, f"on the premises: {solver.reason}")
     for what, goal, with_step in (("a sufficient condition for gap > 0", s0["gap"] > 0, False),
                                   ("preserved by one step", inv(ops, s1), True)):
         solver.push()
         if with_step:
             solver.add(*inputs)
         solver.add(z3.Not(goal))
-        left = timeout_s - (time.perf_counter() - start)
-        solver.set("timeout", max(1, int(left * 1000)))
-        r = solver.check() if left > 0 else z3.unknown
+        r = solver.check()
         if r == z3.unknown:
-            why = solver.reason_unknown() if left > 0 else "timeout"
-            return done(Verdict.UNKNOWN, f"whether the candidate {what}: z3 says unknown ({why})")
+            return done(Verdict.UNKNOWN, f"whether the candidate {what}: {solver.reason}")
         if r == z3.sat:
             m = solver.model()
             vals = {n: _model_frac(m, s0[n]) for n in STATE}
@@ -2454,11 +2534,14 @@ def render_result(result: BmcResult) -> str:
     """One BMC result as plain text (the CLI renders it; library code never prints)."""
     b = result.box.to_json()
     gap = f"TH {b['time_headway_s']} s" if b["gap_m"] is None else f"gap {b['gap_m']} m"
-    lines = [f"verdict: {result.verdict.value} (via {result.method}, {result.seconds:.2f} s)",
+    lines = [f"verdict: {result.label} (via {result.method}, {result.seconds:.2f} s"
+             + ("" if result.reproducible else "; cut short by the wall-clock guard: NOT reproducible") + ")",
              f"box: v_host {b['v_host_mps']} m/s, {gap}, closing {b['closing_mps']} m/s, "
              f"a_host {b['a_host_mps2']} m/s^2; mu {result.friction}; lead in "
              f"[{result.lead.a_min_mps2}, {result.lead.a_max_mps2}] m/s^2",
-             result.statement]
+             result.statement,
+             "budgets: " + ", ".join(f"{k} {v}" for k, v in result.budget.items() if v is not None)
+             + "; work spent: " + (", ".join(f"{k} {v}" for k, v in result.work.items()) or "none")]
     cex = result.counterexample
     if cex is not None:
         lines.append(f"counterexample ({cex.source}): start gap {cex.gap_m:.6g} m, v_host {cex.v_host_mps:.6g} m/s, "
@@ -2471,7 +2554,7 @@ def render_result(result: BmcResult) -> str:
         r = result.replay
         lines.append(f"replay: {'collides' if r.collided else 'no collision'}"
                      + (f" at step {r.collision_step}" if r.collision_step else "")
-                     + f", exact-real collision certified: {r.certified}"
+                     + f", exact-model collision certified: {r.certified}"
                      + (f", trace {r.trace}" if r.trace else ""))
     return "\n".join(lines) + "\n"
 

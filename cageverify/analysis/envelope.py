@@ -52,7 +52,7 @@ from cageverify.analysis.bmc import (
     check_friction,
     write_counterexample,
 )
-from cageverify.io import atomic_write_text
+from cageverify.io import atomic_write_text, package_digest
 from cageverify.prover.engine import Verdict
 from cageverify.sim.dynamics import VehicleParams
 from cageverify.spec import CageSpec
@@ -151,9 +151,10 @@ class EnvelopeGrid:
                             half_widths=tuple(Fraction(x) for x in doc["half_widths"]))  # type: ignore[arg-type]
 
 
-#: the envelope's BMC defaults: small paving and z3 budgets and 512 random adversaries per
-#: cell (the grid must fit in minutes)
-ENVELOPE_CONFIG = BmcConfig(timeout_s=0.25, paving_timeout_s=0.75, search_candidates=512)
+#: the envelope's BMC defaults: small paving and z3 work budgets and 512 random adversaries
+#: per cell (the grid must fit in minutes; budgets count work, so the grid's verdicts are the
+#: same on any machine under any load)
+ENVELOPE_CONFIG = BmcConfig(z3_rlimit=50_000, paving_budget=6_000, search_candidates=512)
 
 
 @dataclass(frozen=True)
@@ -173,6 +174,7 @@ class EnvelopeCell:
     counterexample: Counterexample | None = None
     certified: bool | None = None
     files: str | None = None  # folder of the counterexample's files
+    reproducible: bool = True  # False: the wall-clock guard cut it short
 
     @property
     def collision_step(self) -> int | None:
@@ -184,7 +186,7 @@ class EnvelopeCell:
                 "lead_decel_mps2": str(self.lead_decel_mps2), "verdict": self.verdict.value, "method": self.method,
                 "proved_steps": self.proved_steps, "horizon_steps": self.horizon_steps,
                 "seconds": round(self.seconds, 4), "reason": self.reason, "certified": self.certified,
-                "collision_step": self.collision_step, "files": self.files,
+                "collision_step": self.collision_step, "files": self.files, "reproducible": self.reproducible,
                 "counterexample": None if self.counterexample is None else self.counterexample.to_json()}
 
     @staticmethod
@@ -195,6 +197,7 @@ class EnvelopeCell:
             lead_decel_mps2=Fraction(d["lead_decel_mps2"]), verdict=Verdict(d["verdict"]), method=str(d["method"]),
             proved_steps=int(d["proved_steps"]), horizon_steps=int(d["horizon_steps"]), seconds=float(d["seconds"]),
             reason=d["reason"], certified=d.get("certified"), files=d.get("files"),
+            reproducible=bool(d.get("reproducible", True)),
             counterexample=None if d.get("counterexample") is None else Counterexample.from_json(d["counterexample"]))
 
 
@@ -242,10 +245,18 @@ def _config_json(cfg: BmcConfig) -> dict[str, Any]:
     return d
 
 
+#: package parts the envelope's verdicts cannot depend on
+_NOT_ENVELOPE_CODE = ("cli.py", "plot.py", "evidence.py", "records.py", "report/", "campaign/", "train/",
+                      "audit.py", "onnx_policy.py")
+
+
 def envelope_digest(spec: CageSpec, grid: EnvelopeGrid, config: BmcConfig, params: VehicleParams) -> str:
-    """What a cached result depends on, hashed."""
-    key = {"spec_sha256": spec.sha256, "vehicle": params.to_json(), "grid": grid.to_json(),
-           "config": _config_json(config), "encoding": ENCODING_VERSION, "version": __version__}
+    """What a cached result depends on, hashed: the cages' content (not the file's hash:
+    a spec built in code keeps the file's), the vehicle, the grid, the budgets and the
+    code that decides the cells (everything but rendering, reporting and the CLI)."""
+    key = {"spec": spec.content_digest, "vehicle": params.to_json(), "grid": grid.to_json(),
+           "config": _config_json(config), "encoding": ENCODING_VERSION, "version": __version__,
+           "code": package_digest(_NOT_ENVELOPE_CODE)}
     return hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()
 
 
@@ -271,7 +282,7 @@ def _run_cell(spec: CageSpec, grid: EnvelopeGrid, config: BmcConfig, params: Veh
     return EnvelopeCell(index=index, verdict=r.verdict, method=r.method, proved_steps=r.proved_steps,
                         horizon_steps=r.horizon_steps, seconds=r.seconds, reason=r.reason,
                         counterexample=r.counterexample, certified=None if r.replay is None else r.replay.certified,
-                        files=files, **c)
+                        files=files, reproducible=r.reproducible, **c)
 
 
 def _worker(args: tuple[Any, ...]) -> list[EnvelopeCell]:
@@ -405,6 +416,8 @@ def standstill(spec: CageSpec, frictions: Sequence[Fraction], *, params: Vehicle
         cex = r.counterexample
         rows.append({"friction": str(mu), "gap_m": [str(x) for x in STANDSTILL_GAP_M],
                      "horizon_steps": STANDSTILL_STEPS, "verdict": r.verdict.value, "method": r.method,
+                     "refutation_model": r.refutation_model, "reproducible": r.reproducible,
+                     "budget": dict(r.budget),
                      "proved_steps": r.proved_steps, "seconds": round(r.seconds, 3), "reason": r.reason,
                      "collision_step": None if cex is None else cex.steps,
                      "source": None if cex is None else cex.source,
@@ -420,7 +433,11 @@ def render_standstill(rows: Sequence[Mapping[str, Any]], dt_s: Fraction = Fracti
     for r in rows:
         when = "" if r["collision_step"] is None else f", contact after {r['collision_step'] * float(dt_s):.2f} s"
         how = f" ({r['source']})" if r["source"] else (f" ({r['reason']})" if r["reason"] else "")
-        lines.append(f"  mu {float(Fraction(r['friction'])):g}: {r['verdict']} by {r['method']}{when}{how}")
+        model = r.get("refutation_model")
+        verdict = r["verdict"] + (" (float64 only)" if model == "float64" else
+                                  " (exact model)" if model == "exact" else "")
+        guard = "" if r.get("reproducible", True) else " [wall-clock guard: NOT reproducible]"
+        lines.append(f"  mu {float(Fraction(r['friction'])):g}: {verdict} by {r['method']}{when}{how}{guard}")
     return "\n".join(lines) + "\n"
 
 
@@ -442,8 +459,8 @@ def render_summary(result: EnvelopeResult) -> str:
     lines = [
         f"envelope of {result.spec_name}: {len(result.cells)} {cell_word}",
         f"horizon {n} steps ({n * dt:g} s), lead acceleration in [-decel, {_fmt(g.lead_a_max_mps2)}] m/s^2, "
-        f"per cell: {result.config.search_candidates} random adversaries, paving {result.config.paving_timeout_s:g} s, "
-        f"z3 {result.config.timeout_s:g} s",
+        f"per cell: {result.config.search_candidates} random adversaries, paving {result.config.paving_budget} boxes, "
+        f"z3 {result.config.z3_rlimit} resource units",
         "",
         f" {'mu':>5} {'decel':>6} {'proved':>7} {'refuted':>8} {'unknown':>8} {'error':>6}   earliest collision [s]",
     ]
@@ -460,6 +477,15 @@ def render_summary(result: EnvelopeResult) -> str:
     lines.append(f" {'total':>12} {tot[Verdict.PROVED]:>7} {tot[Verdict.REFUTED]:>8} {tot[Verdict.UNKNOWN]:>8} "
                  f"{tot[Verdict.ERROR]:>6}")
     lines.append("")
+    refuted = [c for c in result.cells if c.verdict is Verdict.REFUTED]
+    if refuted:
+        exact = sum(1 for c in refuted if c.certified is True)
+        lines.append(f"refuted cells: {exact} of {len(refuted)} certified in the exact real-arithmetic model"
+                     + ("" if exact == len(refuted) else
+                        f", {len(refuted) - exact} in the float64 simulator only"))
+    guarded = sum(1 for c in result.cells if not c.reproducible)
+    if guarded:
+        lines.append(f"NOT reproducible: {guarded} cell(s) cut short by the wall-clock guard")
     if unk:
         lines.append(f"unknown cells: no collision proved for the first {min(unk) * dt:g}-{max(unk) * dt:g} s "
                      f"(median {sorted(unk)[len(unk) // 2] * dt:g} s) of the horizon")

@@ -608,16 +608,13 @@ def _take(v: Any, idx: Arr) -> Any:
     return v[idx]
 
 
-_BATCH: dict[int, tuple[StepGraph, BatchGraph]] = {}
-
-
 def batch_graph(g: StepGraph) -> BatchGraph:
-    got = _BATCH.get(id(g))
-    if got is None or got[0] is not g:
-        if len(_BATCH) > 64:
-            _BATCH.clear()
-        got = _BATCH[id(g)] = (g, BatchGraph(g))
-    return got[1]
+    """The vectorised evaluator of ``g``, built once and kept on the graph itself."""
+    got = g.memo.get("batch")
+    if got is None:
+        got = g.memo["batch"] = BatchGraph(g)
+    assert isinstance(got, BatchGraph)
+    return got
 
 
 # ================================================================= boxes
@@ -656,10 +653,11 @@ class PavingResult:
     horizon_steps: int
     reason: str | None  # why it stopped short (None when the whole horizon is proved)
     max_boxes: int  # the largest union carried between two steps
-    evaluations: int  # boxes mapped through the step, all told
+    evaluations: int  # work spent: boxes mapped through the step plus BATCH_COST per pass
     seconds: float
     resolution: float  # the cell-width factor that was used
     grid: str = "fast"  # the merge grid that was used (GRIDS)
+    guard_hit: bool = False  # the wall-clock guard stopped it (not reproducible)
 
     @property
     def proved(self) -> bool:
@@ -668,7 +666,7 @@ class PavingResult:
     def to_json(self) -> dict[str, Any]:
         return {"proved_steps": self.proved_steps, "horizon_steps": self.horizon_steps, "reason": self.reason,
                 "max_boxes": self.max_boxes, "evaluations": self.evaluations, "seconds": round(self.seconds, 4),
-                "grid": self.grid, "resolution": self.resolution}
+                "grid": self.grid, "resolution": self.resolution, "guard_hit": self.guard_hit}
 
 
 def _widths(lo: Arr, hi: Arr, grid: Sequence[tuple[Any, ...]], resolution: float) -> Arr:
@@ -706,13 +704,23 @@ def _merge(lo: Arr, hi: Arr, grid: Sequence[tuple[Any, ...]], resolution: float)
     return mlo, mhi
 
 
+#: [work units] the charge for one vectorised pass over the graph, on top of one unit per box:
+#: a pass costs about as much as this many boxes (numpy's per-call overhead), so the budget
+#: follows the time a query takes on a given machine, but counts work, never seconds
+BATCH_COST = 64
+
+
 def pave(graph: StepGraph, box: InitialBox, inputs: Mapping[str, Interval], horizon_steps: int, *,
-         deadline: float, grid: str = "fast", resolution: float = 4.0, case_depth: int = 0, max_boxes: int = 4000,
+         budget: int, guard_deadline: float | None = None, grid: str = "fast", resolution: float = 4.0, case_depth: int = 0, max_boxes: int = 4000,
          split_depth: int = 3, max_width: float = 4.0,
          initial_splits: tuple[int, int, int] = (2, 2, 2),
          progress: Callable[[int, int], None] | None = None) -> PavingResult:
     """Prove steps 1..horizon_steps collision-free by paving (module docstring), or say
-    how far it got. ``inputs``: the enclosures of "action" and "a_lead"."""
+    how far it got. ``inputs``: the enclosures of "action" and "a_lead". ``budget``: at
+    most this many work units are spent (a box mapped through the step is one, a pass over
+    the graph BATCH_COST more; work, never seconds:
+    the answer is the same on any machine); ``guard_deadline``: an optional outer
+    wall-clock guard (a result it stops has ``guard_hit``)."""
     start = time.perf_counter()
     bg = batch_graph(graph)
     cells = GRIDS[grid]
@@ -723,22 +731,25 @@ def pave(graph: StepGraph, box: InitialBox, inputs: Mapping[str, Interval], hori
     evaluations = 0
     peak = len(lo)
 
-    def result(k: int, reason: str | None) -> PavingResult:
+    def result(k: int, reason: str | None, guard_hit: bool = False) -> PavingResult:
         return PavingResult(k, horizon_steps, reason, peak, evaluations, time.perf_counter() - start, resolution,
-                            grid)
+                            grid, guard_hit)
 
     for k in range(horizon_steps):
         out_lo: list[Arr] = []
         out_hi: list[Arr] = []
         plo, phi = lo, hi
         for depth in range(split_depth + 1):
-            if time.perf_counter() > deadline:
-                return result(k, f"paving ran out of time at step {k + 1}")
             m = len(plo)
+            cost = m + BATCH_COST
+            if evaluations + cost > budget:
+                return result(k, f"paving work budget exhausted at step {k + 1}")
+            if guard_deadline is not None and time.perf_counter() > guard_deadline:
+                return result(k, f"wall-clock guard at step {k + 1}", guard_hit=True)
             ins = [(plo[:, j], phi[:, j]) for j in range(4)]
             ins += [(np.full(m, a_act.lo), np.full(m, a_act.hi)), (np.full(m, a_lead.lo), np.full(m, a_lead.hi))]
             vals = bg.evaluate(ins, case_depth)
-            evaluations += m
+            evaluations += cost
             nlo = np.stack([vals[o][0] for o in gap_out], axis=1)
             nhi = np.stack([vals[o][1] for o in gap_out], axis=1)
             bad = ~(nlo[:, 0] > 0)
@@ -767,24 +778,30 @@ def pave(graph: StepGraph, box: InitialBox, inputs: Mapping[str, Interval], hori
 
 
 def prove(graph: StepGraph, box: InitialBox, inputs: Mapping[str, Interval], horizon_steps: int, *,
-          deadline: float, portfolio: Sequence[tuple[str, float, int]] = PORTFOLIO) -> PavingResult:
+          budget: int, guard_deadline: float | None = None,
+          portfolio: Sequence[tuple[str, float, int]] = PORTFOLIO) -> PavingResult:
     """Run :func:`pave` with each (grid, resolution) of the portfolio until one proves the
-    horizon or the deadline passes; the result that proved the most steps (its time is
-    the whole portfolio's)."""
+    horizon or the ``budget`` (boxes mapped, over the whole portfolio) is spent; the
+    result that proved the most steps (its time and work are the whole portfolio's)."""
     start = time.perf_counter()
     best: PavingResult | None = None
+    spent = 0
+    guard_hit = False
     for grid, res, depth in portfolio:
-        if time.perf_counter() >= deadline:
+        if spent >= budget:
             break
-        r = pave(graph, box, inputs, horizon_steps, deadline=deadline, grid=grid, resolution=res, case_depth=depth)
+        r = pave(graph, box, inputs, horizon_steps, budget=budget - spent, guard_deadline=guard_deadline,
+                 grid=grid, resolution=res, case_depth=depth)
+        spent += r.evaluations
+        guard_hit = guard_hit or r.guard_hit
         if best is None or r.proved_steps > best.proved_steps:
             best = r
-        if r.proved:
+        if r.proved or r.guard_hit:
             break
     if best is None:
-        best = PavingResult(0, horizon_steps, "no time left for paving", 0, 0, 0.0, 0.0, "none")
-    return PavingResult(best.proved_steps, best.horizon_steps, best.reason, best.max_boxes, best.evaluations,
-                        time.perf_counter() - start, best.resolution, best.grid)
+        best = PavingResult(0, horizon_steps, "no paving budget", 0, 0, 0.0, 0.0, "none")
+    return PavingResult(best.proved_steps, best.horizon_steps, best.reason, best.max_boxes, spent,
+                        time.perf_counter() - start, best.resolution, best.grid, guard_hit and not best.proved)
 
 
 __all__ = ["GRIDS", "PORTFOLIO", "BatchGraph", "PavingResult", "batch_graph", "initial_boxes", "pave", "prove"]

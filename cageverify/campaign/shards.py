@@ -35,7 +35,6 @@ backend ran them (tested).
 from __future__ import annotations
 
 import concurrent.futures as cf
-import functools
 import hashlib
 import importlib
 import json
@@ -51,7 +50,7 @@ from typing import Any
 
 from cageverify import __version__
 from cageverify.errors import InputError
-from cageverify.io import atomic_write_bytes, atomic_write_text
+from cageverify.io import atomic_write_bytes, atomic_write_text, package_digest
 
 BACKENDS = ("local", "ray")
 _KEY = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]*$")
@@ -92,18 +91,10 @@ class Shard:
 _NOT_CAMPAIGN_CODE = ("cli.py", "plot.py", "evidence.py", "report/", "analysis/", "prover/")
 
 
-@functools.cache
 def code_digest() -> str:
     """SHA-256 of the cageverify source a campaign runs (simulator, rules, policies, campaigns,
     bundled specs and scenario sets): a finished shard computed by other code is not reused."""
-    root = Path(__file__).resolve().parents[1]
-    h = hashlib.sha256()
-    for p in sorted([*root.rglob("*.py"), *root.rglob("*.toml")]):
-        rel = p.relative_to(root).as_posix()
-        if rel.startswith(_NOT_CAMPAIGN_CODE) or "__pycache__" in rel:
-            continue
-        h.update(rel.encode() + b"\0" + p.read_bytes() + b"\0")
-    return h.hexdigest()
+    return package_digest(_NOT_CAMPAIGN_CODE)
 
 
 def key_part(label: str) -> str:

@@ -1,0 +1,139 @@
+"""A z3 solver whose answer is a function of its input: own context, fixed seed, work budget.
+
+Why each part:
+
+* **own context**: z3's state (term ids, caches, the resource counter) is per
+  :class:`z3.Context`; a solver in the shared global context can answer
+  differently after other queries ran in the process. Formulas built in any
+  context are translated in.
+* **fixed seed**: ``random_seed`` 0, whatever the global parameters say.
+* **work budget**: z3's ``rlimit`` (resource units) counts work, not seconds. A
+  solver's ``rlimit`` applies to each ``check()`` afresh (measured with z3 5.5),
+  while the context's ``rlimit count`` is cumulative; :class:`BudgetedSolver`
+  charges every check to one budget by giving each the units that are left.
+  z3 may overshoot a limit a little before it stops, deterministically.
+  Parameters are set only outside a push: setting one inside a push made z3 5.5
+  re-solve from scratch (a 12-step BMC query went from 9 s to over 60 s).
+* **wall-clock guard** (optional, outer): a verdict it cuts short is ``unknown``
+  with the reason "wall-clock guard" and :attr:`BudgetedSolver.guard_hit` set, so
+  callers flag it as not reproducible.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import z3
+
+GUARD_REASON = "wall-clock guard"
+
+
+class BudgetedSolver:
+    """A solver in a fresh context with ``rlimit`` units for all its checks together."""
+
+    def __init__(self, rlimit: int, *, guard_deadline: float | None = None, logic: str | None = "QF_LRA",
+                 tactic: Any = None) -> None:
+        if isinstance(rlimit, bool) or not isinstance(rlimit, int) or rlimit < 1:
+            raise ValueError(f"rlimit must be a positive integer, got {rlimit!r}")
+        self.ctx = z3.Context()
+        if tactic is not None:
+            self.solver = tactic(self.ctx).solver()
+        elif logic is not None:
+            self.solver = z3.SolverFor(logic, ctx=self.ctx)
+        else:
+            self.solver = z3.Solver(ctx=self.ctx)
+        if tactic is None:  # a tactic's solver takes its seeds from the tactic's parameters
+            self.solver.set("random_seed", 0)
+        self.rlimit = rlimit
+        self.guard_deadline = guard_deadline
+        self.guard_hit = False
+        self.reason: str | None = None
+        self._depth = 0
+        self._armed = False
+        self._arm_reason: str | None = None
+        self._pending: list[Any] = []
+        self._start = self._count()
+
+    def _count(self) -> int:
+        st = self.solver.statistics()
+        keys = st.keys()  # a z3 Statistics object has no __contains__
+        return int(st.get_key_value("rlimit count")) if "rlimit count" in keys else 0
+
+    @property
+    def used(self) -> int:
+        """Resource units spent by this solver's checks so far."""
+        return self._count() - self._start
+
+    def tr(self, f: Any) -> Any:
+        """``f`` (built in any context) in this solver's context."""
+        return f if f.ctx == self.ctx else f.translate(self.ctx)
+
+    def add(self, *fs: Any) -> None:
+        """Assert ``fs``; they reach z3 in one batch at the next push or check (z3 5.5
+        spent 2-4x the work on a BMC unrolling asserted step by step)."""
+        self._pending.extend(fs)
+
+    def _flush(self) -> None:
+        if self._pending:
+            self.solver.add(*[self.tr(f) for f in self._pending])
+            self._pending.clear()
+
+    def _arm(self) -> bool:
+        """Give the next check what is left of the budget (and the guard's time); False
+        (with :attr:`reason`) when nothing is left."""
+        self.reason = None
+        left = self.rlimit - self.used
+        if left <= 0:
+            self.reason = f"z3 work budget exhausted (rlimit {self.rlimit})"
+            return False
+        if self.guard_deadline is not None:
+            t = self.guard_deadline - time.perf_counter()
+            if t <= 0:
+                self.guard_hit, self.reason = True, GUARD_REASON
+                return False
+            self.solver.set("timeout", max(1, int(t * 1000)))
+        self.solver.set("rlimit", left)
+        return True
+
+    def push(self) -> None:
+        """Arm the budget, then push (the next check inside is charged to what is left)."""
+        self._flush()
+        if self._depth == 0:
+            self._armed = self._arm()
+            self._arm_reason = self.reason
+        self._depth += 1
+        self.solver.push()
+
+    def pop(self) -> None:
+        self._pending.clear()  # asserted inside the scope being left: never flushed, so gone
+        self._depth -= 1
+        self.solver.pop()
+
+    def model(self) -> z3.ModelRef:
+        return self.solver.model()
+
+    def check(self) -> z3.CheckSatResult:
+        """sat, unsat, or unknown with :attr:`reason` set (budget, guard or z3's own)."""
+        self._flush()
+        if self._depth == 0:
+            armed = self._arm()
+        else:
+            armed, self.reason = self._armed, self._arm_reason
+        if not armed:
+            return z3.unknown
+        self.reason = None
+        r = self.solver.check()
+        if r == z3.unknown:
+            why = self.solver.reason_unknown()
+            if self.guard_deadline is not None and time.perf_counter() >= self.guard_deadline:
+                self.guard_hit, self.reason = True, GUARD_REASON
+            elif why in ("canceled", "max. resource limit exceeded", "resource limits reached") \
+                    or self.used >= self.rlimit:
+                self.reason = f"z3 work budget exhausted (rlimit {self.rlimit})"
+            else:
+                self.reason = f"z3 says unknown ({why})"
+        return r
+
+
+__all__ = ["GUARD_REASON", "BudgetedSolver"]
