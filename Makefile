@@ -6,7 +6,7 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: prove test lint typecheck pytest property fast mutation-fast bench ledger plot clean models evidence report
+.PHONY: prove test lint typecheck pytest property fast mutation-fast bench ledger plot clean models evidence report check-traces
 
 $(STAMP): pyproject.toml constraints.txt
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -57,25 +57,36 @@ models: $(STAMP)
 	  xargs -P 2 -I{} sh -c 'm=$${1%%:*}; s=$${1##*:}; $(BIN)/cageverify train training/$$m.toml --seed $$s -o training/runs/$$m/seed$$s --json > /dev/null' _ {}
 
 # the safety case of the bundled system (reports/): every evidence record, then the PDF.
-# A command's findings (exit 1) and unknowns (exit 3) are what the records are for; only bad input (2) stops make.
+# Exit codes (README): 0 all good, 1 a finding, 2 bad input, 3 inconclusive or an internal error.
+# A finding (1) is what a record is for and goes on; 2 and 3 stop make, except that envelope's
+# 3 goes on too: its unknown cells are a documented outcome (ok3). Run it from a clean commit:
+# every record then names that commit, and the case its date (reports/README.md).
 EV   := reports/evidence
 CAMP := campaigns
 DDPG_SC := training/runs/ddpg_sc
-ok = rc=$$?; [ $$rc -ne 2 ] || exit 2
+ok  = rc=$$?; [ $$rc -le 1 ] || { echo "make: exit code $$rc is not 0 or 1" >&2; exit $$rc; }
+ok3 = rc=$$?; [ $$rc -le 1 ] || [ $$rc -eq 3 ] || { echo "make: exit code $$rc is not 0, 1 or 3" >&2; exit $$rc; }
 evidence: $(STAMP)
 	$(BIN)/cageverify prove --ledger proofs/kuutti2021 --evidence $(EV) > /dev/null; $(ok)
 	$(BIN)/cageverify check-ledger proofs/kuutti2021 --evidence $(EV) > /dev/null; $(ok)
 	CI=true $(BIN)/cageverify record --id EV-property-tests --kind property_tests --about rules=cageverify/rules.py --about suites=property_tests -- python -m pytest -q property_tests > /dev/null; $(ok)
 	$(BIN)/cageverify record --id EV-mutation --kind mutation --about rules=cageverify/rules.py --about suites=property_tests -- python bench/mutation.py --jobs 2 > /dev/null; $(ok)
 	$(BIN)/cageverify record --id EV-backend-agreement --kind backend_agreement --about rules=cageverify/rules.py --about kernel=cageverify/kernel.py --about ops=cageverify/ops.py -- python -m pytest -q tests/test_backends.py > /dev/null; $(ok)
-	$(BIN)/cageverify envelope -o proofs/kuutti2021/envelope --evidence $(EV) > /dev/null; $(ok)
+	$(BIN)/cageverify envelope -o proofs/kuutti2021/envelope --evidence $(EV) > /dev/null; $(ok3)
 	$(BIN)/cageverify rss --evidence $(EV) > /dev/null; $(ok)
 	$(BIN)/python -c "from cageverify import records; records.train('$(EV)', '$(DDPG_SC)/seed0', 'training/ddpg_sc.toml', command=['cageverify', 'train', 'training/ddpg_sc.toml', '--seed', '0', '-o', '$(DDPG_SC)/seed0'])"
 	$(BIN)/cageverify evaluate naturalistic $(DDPG_SC)/seed0/policy $(DDPG_SC)/seed1/policy $(DDPG_SC)/seed2/policy -o $(CAMP)/sc-nat --evidence $(EV) > /dev/null; $(ok)
 	$(BIN)/cageverify evaluate naturalistic $(DDPG_SC)/seed0/policy --cage -o $(CAMP)/sc-nat-caged --evidence $(EV) > /dev/null; $(ok)
-	$(BIN)/cageverify audit $(CAMP)/sc-nat-caged/*/traces/*.parquet --evidence $(EV) > /dev/null; $(ok)
+	$(BIN)/cageverify audit $(CAMP)/sc-nat-caged/*/traces/*.parquet --digests $(CAMP)/sc-nat-caged/audit.json --evidence $(EV) > /dev/null; $(ok)
 	$(BIN)/cageverify evaluate adversarial $(DDPG_SC)/seed0/policy --episodes 1000 -o $(CAMP)/sc-adv --evidence $(EV) > /dev/null; $(ok)
 	$(BIN)/cageverify evaluate ncap $(DDPG_SC)/seed0/policy -o $(CAMP)/sc-ncap --evidence $(EV) > /dev/null; $(ok)
 
 report: $(STAMP)
 	$(BIN)/cageverify report build -o reports/safety_case.pdf; $(ok)
+
+# EV-audit cites the digests of the caged campaign's traces (campaigns/sc-nat-caged/audit.json), not the
+# traces (not committed): regenerate them bit for bit (the campaign also rewrites its summaries, the same
+# bytes when nothing changed) and check each against its digest; exit 1 unless EV-audit is supported
+check-traces: $(STAMP)
+	$(BIN)/cageverify evaluate naturalistic $(DDPG_SC)/seed0/policy --cage -o $(CAMP)/sc-nat-caged > /dev/null; $(ok)
+	$(BIN)/cageverify report check --id EV-audit

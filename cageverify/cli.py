@@ -232,12 +232,19 @@ def audit(
     json_out: Annotated[bool, typer.Option("--json", help="Print the audit as JSON.")] = False,
     max_reported: Annotated[int, typer.Option(help="Violations listed per check and trace.", min=0)] = 20,
     evidence: EvidenceOpt = None,
+    digests: Annotated[Path | None, typer.Option("--digests", metavar="FILE", help="With --evidence: write each "
+                                                 "trace's SHA-256 and audit result into FILE (JSON), which the "
+                                                 "record cites instead of the traces (for traces not kept in the "
+                                                 "repository; the report checks those present against it).")]
+    = None,
 ) -> None:
     """Check traces against the cage invariants, recomputing from the raw state."""
     from cageverify import spec as specmod
     from cageverify.audit import audit as run_audit
 
     _writable_dir(evidence, "--evidence")
+    if digests is not None and not evidence:
+        _fail(InputError(digests, "--digests", "only with --evidence (the digest list is what the record cites)"))
     try:
         cages = specmod.resolve(spec) if spec is not None else None
         reports = [run_audit(t, cages, max_reported=max_reported) for t in traces]
@@ -246,7 +253,7 @@ def audit(
     if evidence:
         from cageverify import records
 
-        _evidence(records.audit, evidence, reports, spec=cages, command=sys.argv)
+        _evidence(records.audit, evidence, reports, spec=cages, command=sys.argv, digests=digests)
     if json_out:
         print(json.dumps([r.to_json() for r in reports], indent=2, default=str))
     else:

@@ -34,9 +34,11 @@ Example (abridged)::
 
 from __future__ import annotations
 
+import datetime
 import hashlib
 import json
 import math
+import mmap
 import numbers
 import os
 import platform
@@ -126,15 +128,18 @@ class State(Enum):
 class CodeVersion:
     """The code a run used: a git commit, and whether tracked files differed from it.
 
-    ``dirty`` is None when it could not be determined (e.g. packed objects).
+    ``dirty`` is None when it could not be determined (objects that cannot be
+    read); ``date`` is the commit's committer date (ISO 8601), None when unknown.
     """
 
     commit: str = "unknown"
     dirty: bool | None = None
+    date: str | None = None
 
     def describe(self) -> str:
         tail = {True: " (dirty)", False: "", None: " (dirty: unknown)"}[self.dirty]
-        return f"{self.commit}{tail}"
+        when = f" of {self.date}" if self.date else ""
+        return f"{self.commit}{when}{tail}"
 
 
 @dataclass(frozen=True)
@@ -144,6 +149,7 @@ class Fingerprint:
     path: str
     sha256: str
     caption: str = ""  # artefacts only: the caption of a figure in the report
+    lists: bool = False  # artefacts only: a digest list (:func:`write_digests`) of files not kept
 
 
 @dataclass(frozen=True)
@@ -191,6 +197,8 @@ class Evidence:
     about: Mapping[str, Fingerprint] = field(default_factory=dict)
     recheck: tuple[str, ...] = ()
     created: str | None = None
+    budgets: Mapping[str, Any] = field(default_factory=dict)  # the work budgets the run used
+    reproducible: bool = True  # False: a wall-clock guard cut a verdict short
 
     def check(self, name: str) -> Check | None:
         return next((c for c in self.checks if c.name == name), None)
@@ -230,30 +238,63 @@ class Evidence:
                 "command": list(self.run.command),
                 "versions": {"cageverify": self.run.cageverify, "python": self.run.python,
                              "packages": dict(self.run.packages)},
-                "code": {"commit": self.run.code.commit, "dirty": self.run.code.dirty},
+                "code": {"commit": self.run.code.commit, "dirty": self.run.code.dirty,
+                         "date": self.run.code.date},
             },
             "recheck": list(self.recheck),
             "created": self.created,
+            "budgets": _json_value(self.budgets, "budgets"),
+            "reproducible": self.reproducible,
         }
 
 
-def _fp_json(fp: Fingerprint, caption: bool = False) -> dict[str, str]:
-    out = {"path": fp.path, "sha256": fp.sha256}
+def _fp_json(fp: Fingerprint, caption: bool = False) -> dict[str, Any]:
+    out: dict[str, Any] = {"path": fp.path, "sha256": fp.sha256}
     if caption and fp.caption:
         out["caption"] = fp.caption
+    if fp.lists:
+        out["lists"] = True
     return out
+
+
+def _json_value(value: object, name: str, source: str | None = None) -> Any:
+    """A plain JSON value (object, list, string, finite number, boolean, null), copied;
+    anything else is an EvidenceError naming ``name``."""
+    if value is None or isinstance(value, bool | str):
+        return value
+    if isinstance(value, numbers.Integral):
+        return int(value)
+    if isinstance(value, numbers.Real):
+        f = float(value)
+        if not math.isfinite(f):
+            raise EvidenceError(source, name, f"not a finite number: {value}")
+        return f
+    if isinstance(value, Mapping):
+        out = {}
+        for k, v in value.items():
+            if not isinstance(k, str):
+                raise EvidenceError(source, name, f"keys must be strings, not {type(k).__name__}")
+            out[k] = _json_value(v, f"{name}.{k}", source)
+        return out
+    if isinstance(value, list | tuple):
+        return [_json_value(v, f"{name}[{i}]", source) for i, v in enumerate(value)]
+    raise EvidenceError(source, name, f"not a JSON value: {type(value).__name__}")
 
 
 @dataclass(frozen=True)
 class Change:
     """A fingerprinted file whose hash is not the recorded one (``current`` None: absent)."""
 
-    role: str  # "artefact" or the 'about' role
+    role: str  # "artefact", "listed" (a file of a digest list) or the 'about' role
     path: str
     recorded: str
     current: str | None
+    listed_in: str = ""  # role "listed": the digest list naming the file
 
     def describe(self) -> str:
+        if self.role == "listed":
+            what = "absent" if self.current is None else f"changed: sha256 {self.recorded[:12]} -> {self.current[:12]}"
+            return f"{self.path} (listed in {self.listed_in}) {what}"
         if self.current is None:
             return f"{self.role} {self.path} is absent (recorded sha256 {self.recorded[:12]})"
         return (f"{self.role} {self.path} changed: sha256 {self.recorded[:12]} -> "
@@ -269,6 +310,7 @@ class Status:
     reasons: tuple[str, ...] = ()
     changes: tuple[Change, ...] = ()
     verdict: Verdict | None = None  # None: no record
+    notes: tuple[str, ...] = ()  # what was not checked and why (never shown as a reason)
 
     @property
     def current(self) -> bool:
@@ -373,23 +415,185 @@ def _resolve_ref(git_dir: Path, ref: str, depth: int = 0) -> str | None:
     return None
 
 
-def _read_object(common: Path, sha: str) -> tuple[str, bytes] | None:
-    """A loose object (type, body); None when it is packed or absent."""
-    p = common / "objects" / sha[:2] / sha[2:]
-    if not p.is_file():
+_OBJ_TYPES = {1: "commit", 2: "tree", 3: "blob", 4: "tag"}
+
+
+class _Objects:
+    """Read-only access to a repository's objects: loose files and pack files (index v2,
+    deltas resolved), as git stores them after a clone or ``git gc``. Nothing is run."""
+
+    def __init__(self, common: Path, hash_len: int) -> None:
+        self.common, self.hash_len = common, hash_len
+        self._packs: list[tuple[mmap.mmap, mmap.mmap]] | None = None  # (index, pack), mapped read-only
+        self._memo: dict[str, tuple[str, bytes] | None] = {}
+
+    def _pack_list(self) -> list[tuple[mmap.mmap, mmap.mmap]]:
+        if self._packs is None:
+            self._packs = []
+            pack_dir = self.common / "objects" / "pack"
+            for idx in sorted(pack_dir.glob("*.idx")) if pack_dir.is_dir() else []:
+                pack = idx.with_suffix(".pack")
+                if pack.is_file() and idx.stat().st_size and pack.stat().st_size:
+                    with idx.open("rb") as fi, pack.open("rb") as fp:
+                        self._packs.append((mmap.mmap(fi.fileno(), 0, access=mmap.ACCESS_READ),
+                                            mmap.mmap(fp.fileno(), 0, access=mmap.ACCESS_READ)))
+        return self._packs
+
+    def read(self, sha: str) -> tuple[str, bytes] | None:
+        """(type, body) of an object; None when it is absent or unreadable."""
+        if sha not in self._memo:
+            self._memo[sha] = self._loose(sha) or self._packed(sha)
+        return self._memo[sha]
+
+    def _loose(self, sha: str) -> tuple[str, bytes] | None:
+        p = self.common / "objects" / sha[:2] / sha[2:]
+        if not p.is_file():
+            return None
+        try:
+            raw = zlib.decompress(p.read_bytes())
+        except zlib.error:
+            return None
+        header, _, body = raw.partition(b"\0")
+        kind, _, _ = header.partition(b" ")
+        return kind.decode("ascii", "replace"), body
+
+    def _offset(self, idx: mmap.mmap, sha: bytes) -> int | None:
+        """The object's offset in the pack, from a version-2 index (binary search)."""
+        if idx[:4] != b"\377tOc" or struct.unpack(">I", idx[4:8])[0] != 2:
+            return None
+        hl = self.hash_len
+        fan = 8
+        lo = struct.unpack(">I", idx[fan + 4 * (sha[0] - 1):fan + 4 * sha[0]])[0] if sha[0] else 0
+        hi = struct.unpack(">I", idx[fan + 4 * sha[0]:fan + 4 * sha[0] + 4])[0]
+        count = struct.unpack(">I", idx[fan + 4 * 255:fan + 1024])[0]
+        names = fan + 1024
+        while lo < hi:
+            mid = (lo + hi) // 2
+            name = idx[names + mid * hl:names + (mid + 1) * hl]
+            if name == sha:
+                offs = names + count * hl + count * 4
+                off = struct.unpack(">I", idx[offs + 4 * mid:offs + 4 * mid + 4])[0]
+                if off & 0x80000000:
+                    big = offs + 4 * count + 8 * (off & 0x7FFFFFFF)
+                    off = struct.unpack(">Q", idx[big:big + 8])[0]
+                return int(off)
+            if name < sha:
+                lo = mid + 1
+            else:
+                hi = mid
         return None
+
+    def _packed(self, sha: str) -> tuple[str, bytes] | None:
+        key = bytes.fromhex(sha)
+        for idx, pack in self._pack_list():
+            off = self._offset(idx, key)
+            if off is not None:
+                return self._entry(pack, off, 0)
+        return None
+
+    def _entry(self, pack: mmap.mmap, off: int, depth: int) -> tuple[str, bytes] | None:
+        if depth > 64:
+            return None
+        c = pack[off]
+        kind = (c >> 4) & 7
+        pos = off + 1
+        while c & 0x80:  # the size: not needed, zlib knows where the data ends
+            c = pack[pos]
+            pos += 1
+        if kind in _OBJ_TYPES:
+            data = _inflate(pack, pos)
+            return None if data is None else (_OBJ_TYPES[kind], data)
+        base: tuple[str, bytes] | None
+        if kind == 6:  # OFS_DELTA: the base lies a (git-varint) distance before this entry
+            c = pack[pos]
+            pos += 1
+            dist = c & 0x7F
+            while c & 0x80:
+                c = pack[pos]
+                pos += 1
+                dist = ((dist + 1) << 7) | (c & 0x7F)
+            base = self._entry(pack, off - dist, depth + 1)
+        elif kind == 7:  # REF_DELTA: the base named by its id
+            base = self.read(pack[pos:pos + self.hash_len].hex())
+            pos += self.hash_len
+        else:
+            return None
+        delta = _inflate(pack, pos)
+        if base is None or delta is None:
+            return None
+        out = _apply_delta(base[1], delta)
+        return None if out is None else (base[0], out)
+
+
+def _inflate(data: mmap.mmap, pos: int) -> bytes | None:
+    d = zlib.decompressobj()
+    out = []
     try:
-        raw = zlib.decompress(p.read_bytes())
+        while not d.eof and pos < len(data):
+            out.append(d.decompress(data[pos:pos + 65536]))
+            pos += 65536
     except zlib.error:
         return None
-    header, _, body = raw.partition(b"\0")
-    kind, _, _ = header.partition(b" ")
-    return kind.decode("ascii", "replace"), body
+    return b"".join(out) if d.eof else None
 
 
-def _head_tree(common: Path, commit: str) -> dict[str, tuple[int, str]] | None:
+def _varint(data: bytes, pos: int) -> tuple[int, int]:
+    n = shift = 0
+    while True:
+        c = data[pos]
+        pos += 1
+        n |= (c & 0x7F) << shift
+        shift += 7
+        if not c & 0x80:
+            return n, pos
+
+
+def _apply_delta(base: bytes, delta: bytes) -> bytes | None:
+    """git's delta format: source and target sizes, then copy and insert instructions."""
+    src, pos = _varint(delta, 0)
+    size, pos = _varint(delta, pos)
+    if src != len(base):
+        return None
+    out = bytearray()
+    while pos < len(delta):
+        op = delta[pos]
+        pos += 1
+        if op & 0x80:
+            offset = length = 0
+            for i in range(4):
+                if op & (1 << i):
+                    offset |= delta[pos] << (8 * i)
+                    pos += 1
+            for i in range(3):
+                if op & (1 << (4 + i)):
+                    length |= delta[pos] << (8 * i)
+                    pos += 1
+            length = length or 0x10000
+            out += base[offset:offset + length]
+        elif op:
+            out += delta[pos:pos + op]
+            pos += op
+        else:
+            return None
+    return bytes(out) if len(out) == size else None
+
+
+def _commit_date(body: bytes) -> str | None:
+    """The committer date of a commit object, ISO 8601 in the committer's own offset."""
+    for line in body.split(b"\n\n", 1)[0].split(b"\n"):
+        if line.startswith(b"committer "):
+            m = re.search(rb" (\d+) ([+-])(\d\d)(\d\d)$", line)
+            if m is None:
+                return None
+            offset = (int(m[3]) * 60 + int(m[4])) * (-1 if m[2] == b"-" else 1)
+            tz = datetime.timezone(datetime.timedelta(minutes=offset))
+            return datetime.datetime.fromtimestamp(int(m[1]), tz).isoformat()
+    return None
+
+
+def _head_tree(objects: _Objects, commit: str) -> dict[str, tuple[int, str]] | None:
     """path -> (mode, sha) of every file of ``commit``'s tree; None if not readable."""
-    obj = _read_object(common, commit)
+    obj = objects.read(commit)
     if obj is None or obj[0] != "commit":
         return None
     first = obj[1].split(b"\n", 1)[0]
@@ -398,7 +602,7 @@ def _head_tree(common: Path, commit: str) -> dict[str, tuple[int, str]] | None:
     out: dict[str, tuple[int, str]] = {}
 
     def walk(tree_sha: str, prefix: str) -> bool:
-        t = _read_object(common, tree_sha)
+        t = objects.read(tree_sha)
         if t is None or t[0] != "tree":
             return False
         body, i = t[1], 0
@@ -483,9 +687,16 @@ def _blob_sha(path: Path, hash_len: int) -> str:
     return h.hexdigest()
 
 
+def _ignored(path: str, ignore: frozenset[str]) -> bool:
+    """``path`` is one of ``ignore`` or lies in a folder of it."""
+    return any(path == x or path.startswith(f"{x}/") for x in ignore)
+
+
 def _worktree_dirty(work: Path, entries: list[_IndexEntry], index_mtime_ns: int,
-                    hash_len: int) -> bool:
+                    hash_len: int, ignore: frozenset[str] = frozenset()) -> bool:
     for e in entries:
+        if ignore and _ignored(e.path, ignore):
+            continue
         if e.stage != 0:
             return True  # an unresolved merge
         if e.skip_worktree or e.mode == 0o160000:  # sparse checkout, submodule
@@ -508,14 +719,18 @@ def _worktree_dirty(work: Path, entries: list[_IndexEntry], index_mtime_ns: int,
     return False
 
 
-def code_version(root: str | Path) -> CodeVersion:
-    """The git commit of the working tree holding ``root`` and whether it is dirty.
+def code_version(root: str | Path, *, ignore: Iterable[str] = ()) -> CodeVersion:
+    """The git commit of the working tree holding ``root``, its date, and whether the tree is dirty.
 
-    Read from the files under ``.git`` only; nothing is run and nothing written.
-    ``dirty`` means a tracked file differs from the commit (staged or not), a
-    tracked file is missing, or a merge is unresolved; untracked files do not
-    count (as in ``git describe --dirty``). ``commit`` is ``"unknown"`` outside a
-    repository; ``dirty`` is None when the objects needed are packed.
+    Read from the files under ``.git`` only (loose objects and pack files); nothing
+    is run and nothing written. ``dirty`` means a tracked file differs from the
+    commit (staged or not), a tracked file is missing, or a merge is unresolved;
+    untracked files do not count (as in ``git describe --dirty``), nor do the
+    paths in ``ignore`` (relative to the working tree, ``/`` separators; a folder
+    covers everything in it): the outputs of an evidence run, which rewrites them.
+    ``commit`` is ``"unknown"`` outside a repository; ``dirty`` is None when the
+    objects needed cannot be read; ``date`` is the commit's committer date
+    (ISO 8601), None when it cannot be read.
     """
     try:
         found = _git_dir(Path(root).resolve())
@@ -528,24 +743,33 @@ def code_version(root: str | Path) -> CodeVersion:
         if not commit or not re.fullmatch(r"[0-9a-f]{40}|[0-9a-f]{64}", commit):
             return CodeVersion()
         hash_len = len(commit) // 2
-        common = _common_dir(git)
+        objects = _Objects(_common_dir(git), hash_len)
+        obj = objects.read(commit)
+        date = _commit_date(obj[1]) if obj is not None and obj[0] == "commit" else None
+        below = Path(root).resolve().relative_to(work)  # ignore is relative to root
+        skip = frozenset(_norm_rel((below / x).as_posix()) for x in ignore)
         index = git / "index"
         if not index.is_file():
-            return CodeVersion(commit, None)
+            return CodeVersion(commit, None, date)
         read = _read_index(index, hash_len)
-        tree = _head_tree(common, commit)
         if read is None:
-            return CodeVersion(commit, None)
+            return CodeVersion(commit, None, date)
         entries, index_mtime = read
-        if _worktree_dirty(work, entries, index_mtime, hash_len):
-            return CodeVersion(commit, True)
+        if _worktree_dirty(work, entries, index_mtime, hash_len, skip):
+            return CodeVersion(commit, True, date)
+        tree = _head_tree(objects, commit)
         if tree is None:
-            return CodeVersion(commit, None)
-        staged = {e.path: (e.mode, e.sha) for e in entries if e.mode != 0o160000}
-        head_files = {p: v for p, v in tree.items() if v[0] != 0o160000}
-        return CodeVersion(commit, staged != head_files)
+            return CodeVersion(commit, None, date)
+        staged = {e.path: (e.mode, e.sha) for e in entries
+                  if e.mode != 0o160000 and not _ignored(e.path, skip)}
+        head_files = {p: v for p, v in tree.items() if v[0] != 0o160000 and not _ignored(p, skip)}
+        return CodeVersion(commit, staged != head_files, date)
     except (OSError, ValueError, IndexError, struct.error):
         return CodeVersion()
+
+
+def _norm_rel(path: str) -> str:
+    return Path(path).as_posix().strip("/")
 
 
 # ------------------------------------------------------------------ making records
@@ -594,13 +818,19 @@ def make(*, id: str, kind: Kind | str, command: Sequence[str], verdict: Verdict 
          artefacts: Sequence[str | Path] = (), captions: Mapping[str, str] | None = None,
          about: Mapping[str, str | Path] | None = None, recheck: Sequence[str] | None = None,
          title: str = "", created: str | None = None,
-         packages: Iterable[str] = DEFAULT_PACKAGES, code: CodeVersion | None = None) -> Evidence:
+         packages: Iterable[str] = DEFAULT_PACKAGES, code: CodeVersion | None = None,
+         digest_lists: Sequence[str | Path] = (), budgets: Mapping[str, object] | None = None,
+         reproducible: bool = True, outputs: Iterable[str] = ()) -> Evidence:
     """Make a record, hashing every artefact and 'about' file now.
 
     Paths may be absolute or relative to ``root`` and must lie inside it; they are
     stored relative to it. ``captions`` maps an artefact path (as given) to the
-    caption of its figure in the report. ``recheck`` defaults to ``command``.
-    ``code`` defaults to :func:`code_version` of ``root``.
+    caption of its figure in the report; ``digest_lists`` names the artefacts that
+    are digest lists (:func:`write_digests`). ``recheck`` defaults to ``command``.
+    ``budgets`` are the work budgets the run used (a JSON object), ``reproducible``
+    False when a wall-clock guard cut a verdict short. ``code`` defaults to
+    :func:`code_version` of ``root``, where the artefacts and ``outputs`` (paths
+    relative to the root that evidence runs rewrite) do not make the tree dirty.
     """
     root_p = Path(root)
     if not _ID_RE.match(id):
@@ -615,11 +845,18 @@ def make(*, id: str, kind: Kind | str, command: Sequence[str], verdict: Verdict 
     except ValueError:
         raise EvidenceError(None, "verdict", f"{verdict!r} is not pass, fail or inconclusive") from None
     captions = dict(captions or {})
+    lists = {_rel(x, root_p, "digest_lists")[0] for x in digest_lists}
     arts: list[Fingerprint] = []
     for a in artefacts:
         rel, full = _rel(a, root_p, "artefacts")
+        if rel in lists:
+            read_digests(full)  # a digest list that cannot be read is refused now, not at report time
         arts.append(Fingerprint(rel, sha256_path(full),
-                                captions.get(str(a), captions.get(rel, ""))))
+                                captions.get(str(a), captions.get(rel, "")), rel in lists))
+    unlisted = sorted(lists - {a.path for a in arts})
+    if unlisted:
+        raise EvidenceError(unlisted[0], "digest_lists", "not one of the artefacts")
+    budgets_v = _json_value(dict(budgets or {}), "budgets")
     abouts: dict[str, Fingerprint] = {}
     for role, p in sorted((about or {}).items()):
         if not role:
@@ -631,8 +868,10 @@ def make(*, id: str, kind: Kind | str, command: Sequence[str], verdict: Verdict 
         id=id, kind=kind_v, verdict=verdict_v, title=title, figures=figs,
         checks=tuple(checks), tables=tuple(tables), artefacts=tuple(arts), about=abouts,
         run=Run(tuple(command), __version__, platform.python_version(),
-                packages_versions(packages), code if code is not None else code_version(root_p)),
-        recheck=tuple(recheck if recheck is not None else command), created=created)
+                packages_versions(packages),
+                code if code is not None else code_version(root_p, ignore=[*outputs, *(a.path for a in arts)])),
+        recheck=tuple(recheck if recheck is not None else command), created=created, budgets=budgets_v,
+        reproducible=bool(reproducible))
 
 
 def dumps(evidence: Evidence) -> str:
@@ -655,6 +894,75 @@ def record_path(evidence_dir: str | Path, evidence_id: str) -> Path:
 def write_to(evidence_dir: str | Path, evidence: Evidence) -> Path:
     """Write the record into an evidence folder under its id."""
     return write(record_path(evidence_dir, evidence.id), evidence)
+
+
+# ------------------------------------------------------------------ digest lists
+
+DIGESTS_KIND = "cageverify.digests"
+
+
+def write_digests(path: str | Path, root: str | Path, files: Sequence[str | Path], *,
+                  details: Mapping[str, Mapping[str, object]] | None = None, about: str = "",
+                  hasher: Hasher | None = None) -> Path:
+    """Write (atomically) a digest list: the SHA-256 of each of ``files`` (inside ``root``,
+    stored relative to it), with optional per-file ``details`` (keyed by the path as given
+    or relative) and a one-line ``about``. A record cites it as an artefact instead of
+    files too large to keep in the repository; the report then checks each listed file
+    that is present against its digest (see :func:`status`)::
+
+        {"schema": 1, "kind": "cageverify.digests", "about": "...",
+         "files": [{"path": "campaigns/x/t0.parquet", "sha256": "...", ...details}]}
+    """
+    root_p = Path(root)
+    h = hasher or Hasher()
+    rows = []
+    seen: set[str] = set()
+    for f in files:
+        rel, full = _rel(f, root_p, "files")
+        if rel in seen:
+            raise EvidenceError(str(f), "files", "listed twice")
+        seen.add(rel)
+        if full.is_dir():
+            raise EvidenceError(str(f), "files", "a digest list names files, not folders")
+        extra = dict((details or {}).get(str(f), (details or {}).get(rel, {})))
+        clash = sorted({"path", "sha256"} & extra.keys())
+        if clash:
+            raise EvidenceError(str(f), f"details.{clash[0]}", "reserved for the digest list itself")
+        sha = h(full)
+        assert sha is not None  # _rel checked that it exists
+        rows.append({"path": rel, "sha256": sha, **_json_value(extra, f"details[{rel}]")})
+    doc = {"schema": 1, "kind": DIGESTS_KIND, "about": about, "files": sorted(rows, key=lambda r: r["path"])}
+    atomic_write_text(path, json.dumps(doc, sort_keys=True, indent=1, ensure_ascii=False, allow_nan=False) + "\n")
+    return Path(path)
+
+
+def read_digests(path: str | Path) -> list[tuple[str, str]]:
+    """(path, sha256) of every file a digest list names; an EvidenceError naming the field
+    when it is not one."""
+    p = Path(path)
+    try:
+        doc = json.loads(p.read_text(encoding="utf-8"), parse_constant=_reject_constant)
+    except FileNotFoundError:
+        raise EvidenceError(p, None, "no such digest list") from None
+    except (OSError, ValueError) as e:
+        raise EvidenceError(p, None, f"not a readable digest list ({e})") from None
+    r = _Reader(str(p))
+    if not isinstance(doc, dict) or doc.get("kind") != DIGESTS_KIND:
+        raise r.fail("kind", f"not a digest list (kind {DIGESTS_KIND!r} expected)")
+    if doc.get("schema") != 1:
+        raise r.fail("schema", f"unsupported schema {doc.get('schema')!r} (this cageverify reads 1)")
+    rows = doc.get("files")
+    if not isinstance(rows, list):
+        raise r.fail("files", f"must be a list, not {_jtype(rows)}")
+    out = []
+    for i, row in enumerate(rows):
+        if not isinstance(row, dict):
+            raise r.fail(f"files[{i}]", f"must be an object, not {_jtype(row)}")
+        for k in ("path", "sha256"):
+            if k not in row:
+                raise r.fail(f"files[{i}].{k}", "missing")
+        out.append((r.relpath(row["path"], f"files[{i}].path"), r.sha(row["sha256"], f"files[{i}].sha256")))
+    return out
 
 
 # ------------------------------------------------------------------ loading records
@@ -707,9 +1015,12 @@ class _Reader:
         return s
 
     def fingerprint(self, value: object, name: str, caption: bool = False) -> Fingerprint:
-        d = self.obj(value, name, {"path", "sha256"}, {"caption"} if caption else set())
+        d = self.obj(value, name, {"path", "sha256"}, {"caption", "lists"} if caption else set())
+        lists = d.get("lists", False)
+        if not isinstance(lists, bool):
+            raise self.fail(f"{name}.lists", f"must be true or false, not {_jtype(lists)}")
         return Fingerprint(self.relpath(d["path"], f"{name}.path"), self.sha(d["sha256"], f"{name}.sha256"),
-                           self.str_(d.get("caption", ""), f"{name}.caption"))
+                           self.str_(d.get("caption", ""), f"{name}.caption"), lists)
 
     def figure(self, value: object, name: str) -> Figure:
         if isinstance(value, bool | int | str):
@@ -736,7 +1047,7 @@ def _join(prefix: str, name: str) -> str:
 
 
 _TOP_REQUIRED = {"schema", "id", "kind", "verdict", "run", "artefacts", "about", "recheck"}
-_TOP_OPTIONAL = {"title", "figures", "checks", "tables", "created"}
+_TOP_OPTIONAL = {"title", "figures", "checks", "tables", "created", "budgets", "reproducible"}
 
 
 def parse(doc: object, source: str) -> Evidence:
@@ -794,23 +1105,38 @@ def parse(doc: object, source: str) -> Evidence:
     pk = ver["packages"]
     if not isinstance(pk, dict):
         raise r.fail("run.versions.packages", f"must be an object, not {_jtype(pk)}")
-    code_d = r.obj(run_d["code"], "run.code", {"commit", "dirty"}, set())
+    code_d = r.obj(run_d["code"], "run.code", {"commit", "dirty"}, {"date"})
     dirty = code_d["dirty"]
     if dirty is not None and not isinstance(dirty, bool):
         raise r.fail("run.code.dirty", f"must be true, false or null, not {_jtype(dirty)}")
+    date = code_d.get("date")
+    if date is not None:
+        date = r.str_(date, "run.code.date", empty=False)
+        try:
+            datetime.datetime.fromisoformat(date)
+        except ValueError:
+            raise r.fail("run.code.date", f"{date!r} is not an ISO 8601 date and time") from None
     created = d.get("created")
     if created is not None:
         created = r.str_(created, "created")
+    budgets = d.get("budgets", {})
+    if not isinstance(budgets, dict):
+        raise r.fail("budgets", f"must be an object, not {_jtype(budgets)}")
+    budgets = _json_value(budgets, "budgets", source)
+    reproducible = d.get("reproducible", True)
+    if not isinstance(reproducible, bool):
+        raise r.fail("reproducible", f"must be true or false, not {_jtype(reproducible)}")
     run = Run(r.argv(run_d["command"], "run.command"),
               r.str_(ver["cageverify"], "run.versions.cageverify"),
               r.str_(ver["python"], "run.versions.python"),
               {k: r.str_(v, f"run.versions.packages.{k}") for k, v in pk.items()},
-              CodeVersion(r.str_(code_d["commit"], "run.code.commit"), dirty))
+              CodeVersion(r.str_(code_d["commit"], "run.code.commit"), dirty, date))
     return Evidence(id=ev_id, kind=r.enum(Kind, d["kind"], "kind"),
                     verdict=r.enum(Verdict, d["verdict"], "verdict"), run=run,
                     title=r.str_(d.get("title", ""), "title"), figures=figures,
                     checks=tuple(checks), tables=tuple(tables), artefacts=arts, about=about,
-                    recheck=r.argv(d["recheck"], "recheck"), created=created)
+                    recheck=r.argv(d["recheck"], "recheck"), created=created, budgets=budgets,
+                    reproducible=reproducible)
 
 
 def load(path: str | Path) -> Evidence:
@@ -873,21 +1199,41 @@ def status(evidence: Evidence, root: str | Path, *, hasher: Hasher | None = None
     h = hasher or Hasher()
     root_p = Path(root)
     changes: list[Change] = []
+    unreadable: list[str] = []
+    notes: list[str] = []
     for a in evidence.artefacts:
         cur = h(root_p / a.path)
         if cur != a.sha256:
             changes.append(Change("artefact", a.path, a.sha256, cur))
+        elif a.lists:
+            try:
+                listed = read_digests(root_p / a.path)
+            except EvidenceError as e:
+                unreadable.append(f"digest list {a.path} cannot be read: {e.problem}")
+                continue
+            absent = 0
+            for path, sha in listed:
+                now = h(root_p / path)
+                if now is None:
+                    absent += 1
+                elif now != sha:
+                    changes.append(Change("listed", path, sha, now, a.path))
+            if absent:
+                notes.append(f"{absent} of {len(listed)} files listed in {a.path} are not present "
+                             "(not kept in the repository; each is checked against its digest when "
+                             "regenerated)")
     for role, fp in evidence.about.items():
         cur = h(root_p / fp.path)
         if cur != fp.sha256:
             changes.append(Change(role, fp.path, fp.sha256, cur))
-    if changes:
-        state = State.MISSING if any(c.current is None for c in changes) else State.STALE
-        return Status(evidence.id, state, tuple(c.describe() for c in changes), tuple(changes),
-                      evidence.verdict)
+    if changes or unreadable:
+        gone = unreadable or any(c.current is None and c.role != "listed" for c in changes)
+        state = State.MISSING if gone else State.STALE
+        return Status(evidence.id, state, (*unreadable, *(c.describe() for c in changes)), tuple(changes),
+                      evidence.verdict, tuple(notes))
     if evidence.verdict is Verdict.PASS:
-        return Status(evidence.id, State.SUPPORTED, (), (), evidence.verdict)
+        return Status(evidence.id, State.SUPPORTED, (), (), evidence.verdict, tuple(notes))
     detail = evidence.failure_detail()
     state = State.FAILED if evidence.verdict is Verdict.FAIL else State.INCONCLUSIVE
     reason = f"verdict {evidence.verdict.value}" + (f": {detail}" if detail else "")
-    return Status(evidence.id, state, (reason,), (), evidence.verdict)
+    return Status(evidence.id, state, (reason,), (), evidence.verdict, tuple(notes))

@@ -20,6 +20,9 @@ Conventions shared by every record:
   re-runs it;
 * the verdict is the one the command's exit code gives (0 pass, 1 fail, 3
   inconclusive: what ``report recheck`` compares it with), except where noted;
+* ``budgets`` (prove, rss, envelope, repair) are the work budgets the run used and
+  ``reproducible`` False when a wall-clock guard cut one of its verdicts short:
+  stored as given (``report --strict`` fails on a record that is not reproducible);
 * a record is *about* only the files its result depends on (the spec, the
   policy weights, the scenario set, the code that decides it), so an edit
   elsewhere never makes it stale. Code is fingerprinted where the running
@@ -148,12 +151,37 @@ def _same_spec(spec: CageSpec, recorded_sha: object, source: str | Path) -> None
                           f"not {spec.name} ({spec.sha256[:12]})")
 
 
+def evidence_outputs(evidence_dir: str | Path, root: Path) -> list[str]:
+    """What evidence runs rewrite, relative to ``root``: the evidence folder and every
+    artefact of a record in it. A run of ``make evidence`` rewrites them one command after
+    another, so they never make the tree dirty for a later record (records that cannot be
+    read are left to the report, which names them)."""
+    d = Path(evidence_dir)
+    full = (d if d.is_absolute() else root / d).resolve()
+    out: list[str] = []
+    if full.is_relative_to(root.resolve()):
+        out.append(full.relative_to(root.resolve()).as_posix())
+    for f in sorted(full.glob("*.json")) if full.is_dir() else []:
+        try:
+            rec = ev.load(f)
+        except InputError:
+            continue
+        out += [a.path for a in rec.artefacts]
+    return out
+
+
 def write_record(evidence_dir: str | Path, *, id: str, kind: Kind, command: Sequence[str], verdict: Verdict,
                  title: str, about: Mapping[str, str | Path], figures: Mapping[str, object] | None = None,
                  checks: Sequence[Check] = (), tables: Sequence[Table] = (),
-                 artefacts: Sequence[str | Path] = (), captions: Mapping[str, str] | None = None) -> Evidence:
+                 artefacts: Sequence[str | Path] = (), captions: Mapping[str, str] | None = None,
+                 digest_lists: Sequence[str | Path] = (), budgets: Mapping[str, object] | None = None,
+                 reproducible: bool = True) -> Evidence:
     """Make a record rooted at the current folder (every path inside it), with
-    ``recheck`` = ``command`` (normalised), and write it into ``evidence_dir``."""
+    ``recheck`` = ``command`` (normalised), and write it into ``evidence_dir``.
+
+    ``budgets`` (the work budgets the run used, a JSON object) and ``reproducible``
+    (False when a wall-clock guard cut a verdict short) are stored as given; the
+    code version ignores :func:`evidence_outputs`."""
     root = _root()
     for a in artefacts:
         inside_root(a, root, "artefacts")
@@ -163,7 +191,8 @@ def write_record(evidence_dir: str | Path, *, id: str, kind: Kind, command: Sequ
     argv = normalise_command(command)
     rec = ev.make(id=id, kind=kind, command=argv, recheck=argv, verdict=verdict, root=root, title=title,
                   figures=figures, checks=checks, tables=tables, artefacts=artefacts, captions=caps,
-                  about=about)
+                  about=about, digest_lists=digest_lists, budgets=budgets, reproducible=reproducible,
+                  outputs=evidence_outputs(evidence_dir, root))
     ev.write_to(evidence_dir, rec)
     return rec
 
@@ -210,6 +239,11 @@ def _read_json(path: Path, what: str) -> Any:
         raise RecordError(path, None, f"no such file: not a {what}") from None
     except (OSError, ValueError) as e:
         raise RecordError(path, None, f"not a readable {what} ({e})") from None
+
+
+def _manifest(out: Path) -> list[Path]:
+    """A campaign's manifest (``campaign.json``: every shard's digest), when it wrote one."""
+    return [out / "campaign.json"] if (out / "campaign.json").is_file() else []
 
 
 # ------------------------------------------------------------------ policies of a campaign
@@ -269,7 +303,8 @@ def _campaign_policies(out_dir: Path, labels: Iterable[str]) -> dict[str, Path]:
 
 
 def prove(evidence_dir: str | Path, report: ProofReport, spec: CageSpec, *,
-          ledger_dir: str | Path | None = None, command: Sequence[str]) -> Evidence:
+          ledger_dir: str | Path | None = None, command: Sequence[str],
+          budgets: Mapping[str, object] | None = None, reproducible: bool = True) -> Evidence:
     """``EV-prove-<spec>``: one check per obligation (a refutation's detail is its
     counterexample); artefacts the ledger written (when ``ledger_dir``) and the
     spec's drawing ``proofs/<spec>/cages.png`` when there is one."""
@@ -300,7 +335,8 @@ def prove(evidence_dir: str | Path, report: ProofReport, spec: CageSpec, *,
                         verdict=Verdict.from_exit_code(report.exit_code),
                         title=f"z3 verdicts of the obligations of {spec.name}",
                         about={"spec": _spec_file(spec), **_code("rules.py", "spec.py", "ops.py", "prover")},
-                        figures=figures, checks=checks, artefacts=artefacts, captions=captions)
+                        figures=figures, checks=checks, artefacts=artefacts, captions=captions, budgets=budgets,
+                        reproducible=reproducible)
 
 
 def check_ledger(evidence_dir: str | Path, checks: Sequence[LedgerCheck], ledger_dir: str | Path, *,
@@ -323,7 +359,7 @@ def check_ledger(evidence_dir: str | Path, checks: Sequence[LedgerCheck], ledger
 
 
 def rss(evidence_dir: str | Path, sweep: RssSweep, *, spec: CageSpec | str | Path | None,
-        command: Sequence[str]) -> Evidence:
+        command: Sequence[str], budgets: Mapping[str, object] | None = None, reproducible: bool = True) -> Evidence:
     """``EV-rss``: one check per friction value (a refutation's detail is the state
     closer than RSS's safe distance where the cage does not brake)."""
     s = _resolve_spec(spec)
@@ -346,12 +382,13 @@ def rss(evidence_dir: str | Path, sweep: RssSweep, *, spec: CageSpec | str | Pat
                         title=f"The {s.name} cages against RSS's minimum safe longitudinal distance",
                         about={"spec": _spec_file(s), **_code("analysis/rss.py", "rules.py", "ops.py", "spec.py",
                                                               "prover/engine.py")},
-                        figures=figures, checks=checks)
+                        figures=figures, checks=checks, budgets=budgets, reproducible=reproducible)
 
 
 def envelope(evidence_dir: str | Path, result_json_path: str | Path, summary: Mapping[str, Any], *,
              spec: CageSpec | str | Path | None, command: Sequence[str],
-             images: Sequence[str | Path] | Mapping[str, str] = ()) -> Evidence:
+             images: Sequence[str | Path] | Mapping[str, str] = (), budgets: Mapping[str, object] | None = None,
+             reproducible: bool = True) -> Evidence:
     """``EV-envelope`` from plain data: ``summary`` holds the cell counts ``proved``,
     ``refuted``, ``unknown``, ``error`` (or ``errors``), optionally ``checks`` (a list of
     ``{"name", "verdict", "detail"}``, verdict a prover or a record verdict) and any
@@ -382,22 +419,33 @@ def envelope(evidence_dir: str | Path, result_json_path: str | Path, summary: Ma
         checks.append(Check(c["name"], v, str(c.get("detail", ""))))
     captions = dict(images) if isinstance(images, Mapping) else {}
     artefacts: list[str | Path] = [result_json_path, *(images.keys() if isinstance(images, Mapping) else images)]
+    # the rest of what the run wrote beside the result: the replayable counterexamples, the standstill query
+    folder = Path(result_json_path).parent
+    artefacts += [folder / name for name in ("standstill.json", "counterexamples", "standstill")
+                  if (folder / name).exists()]
     return write_record(evidence_dir, id="EV-envelope", kind=Kind.ENVELOPE, command=command,
                         verdict=_verdict_of_counts(n["proved"], n["refuted"], n["unknown"], n["error"]),
                         title=f"Bounded model checking of the caged closed loop ({s.name})",
                         about={"spec": _spec_file(s), **_code("analysis/envelope.py", "analysis/bmc.py",
                                                               "analysis/paving.py", "sim/dynamics.py", "rules.py",
                                                               "ops.py")},
-                        figures=figures, checks=checks, artefacts=artefacts, captions=captions)
+                        figures=figures, checks=checks, artefacts=artefacts, captions=captions, budgets=budgets,
+                        reproducible=reproducible)
 
 
 # ------------------------------------------------------------------ audit, train
 
 
 def audit(evidence_dir: str | Path, reports: Sequence[AuditReport], *, spec: CageSpec | None,
-          command: Sequence[str]) -> Evidence:
+          command: Sequence[str], digests: str | Path | None = None) -> Evidence:
     """``EV-audit``: one check per audit check (pass = no step of any trace violates
-    it), the counts as figures, the traces as artefacts; pass iff every trace is clean."""
+    it), the counts as figures; pass iff every trace is clean.
+
+    The traces are the artefacts, or with ``digests`` a digest list written there
+    (:func:`cageverify.evidence.write_digests`: each trace's SHA-256, steps, clean or
+    not, violations per check, collisions and interventions) is, for traces too large
+    to keep in the repository: the report checks every listed trace that is present,
+    and the traces need not be (a campaign regenerates them bit for bit)."""
     from cageverify.audit import CHECKS
 
     if not reports:
@@ -422,11 +470,27 @@ def audit(evidence_dir: str | Path, reports: Sequence[AuditReport], *, spec: Cag
     about: dict[str, str | Path] = {**_code("audit.py", "rules.py", "ops.py")}
     if spec is not None:
         about["spec"] = _spec_file(spec)
+    root = _root()
+    artefacts: list[str | Path] = [r.path for r in reports]
+    if digests is not None:
+        for r in reports:
+            inside_root(r.path, root, "traces")
+        details = {r.path: {"rows": r.rows, "clean": r.clean,
+                            "violations": {k: int(v) for k, v in sorted(r.counts.items()) if v},
+                            "collisions": int(r.summary.get("collisions", 0)),
+                            "interventions": int(r.summary.get("interventions", 0))} for r in reports}
+        try:
+            ev.write_digests(digests, root, [r.path for r in reports], details=details,
+                             about=f"the {len(reports)} traces audited by cageverify audit (EV-audit): "
+                                   "SHA-256, steps, violations per check")
+        except OSError as e:
+            raise RecordError(digests, "--digests", f"cannot write: {e.strerror or e}") from None
+        artefacts = [digests]
     return write_record(evidence_dir, id="EV-audit", kind=Kind.AUDIT, command=command,
                         verdict=Verdict.PASS if clean == len(reports) else Verdict.FAIL,
                         title=f"Audit of {len(reports)} trace{'s' if len(reports) != 1 else ''} against the cage "
                               "invariants", about=about, figures=figures, checks=checks,
-                        artefacts=[r.path for r in reports])
+                        artefacts=artefacts, digest_lists=[digests] if digests is not None else ())
 
 
 def _to95(returns: Sequence[float], window: int = TRAIN_WINDOW) -> int | None:
@@ -561,6 +625,7 @@ def naturalistic(evidence_dir: str | Path, out_dir: str | Path, rows: Sequence[M
                         verdict=Verdict.FAIL if figures["collisions"] else Verdict.PASS,
                         title=f"Naturalistic test, cages {caged}", about=about, figures=figures, checks=checks,
                         tables=[table], artefacts=[out / "table.md", out / "table.csv", out / "table.json",
+                                                   *_manifest(out),
                                                    *([out / "headway.png"] if (out / "headway.png").is_file()
                                                      else [])],
                         captions={str(out / "headway.png"): f"Distribution of the time headway over every step of "
@@ -595,7 +660,7 @@ def adversarial(evidence_dir: str | Path, out_dir: str | Path, rows: Sequence[Ma
         checks.append(Check(f"{r['label']}.{r['speed_range']}", Verdict.FAIL if n else Verdict.PASS,
                             f"{n} collisions, {nm} near misses in {r['adversaries']} x {r['episodes']} "
                             f"episodes; min TH {mth}" if n else ""))
-    artefacts: list[str | Path] = [out / "adversarial.json", out / "adversarial.md"]
+    artefacts: list[str | Path] = [out / "adversarial.json", out / "adversarial.md", *_manifest(out)]
     captions: dict[str, str] = {}
     for name in doc.get("figures", []):
         p = out / str(name)
@@ -652,10 +717,12 @@ def ncap(evidence_dir: str | Path, out_dir: str | Path, doc: Mapping[str, Any], 
                         title="Euro NCAP AEB Car-to-Car Rear (CCRs, CCRm, CCRb), cage off and on", about=about,
                         figures={"policies": len(pols), "cases": cases, "impacts_cage_off": totals["cage_off"],
                                  "impacts_cage_on": totals["cage_on"]},
-                        checks=checks, tables=[table], artefacts=[out / "ncap.json", out / "ncap.md"])
+                        checks=checks, tables=[table],
+                        artefacts=[out / "ncap.json", out / "ncap.md", *_manifest(out)])
 
 
-def repair(evidence_dir: str | Path, result: RepairResult, *, spec: CageSpec, command: Sequence[str]) -> Evidence:
+def repair(evidence_dir: str | Path, result: RepairResult, *, spec: CageSpec, command: Sequence[str],
+           budgets: Mapping[str, object] | None = None, reproducible: bool = True) -> Evidence:
     """``EV-repair-<spec name>``: one check per obligation of the repaired spec (pass =
     proved) and, with the RSS option, one per friction value; figures: the extra braking
     per cage. Verdict pass iff the repaired spec is proved in full (and RSS, if asked)."""
@@ -678,4 +745,4 @@ def repair(evidence_dir: str | Path, result: RepairResult, *, spec: CageSpec, co
                         about={"spec": _spec_file(spec), **_code("analysis/repair.py", "rules.py", "spec.py",
                                                                  "prover")},
                         artefacts=[] if result.path is None else [result.path],
-                        figures=figures, checks=checks)
+                        figures=figures, checks=checks, budgets=budgets, reproducible=reproducible)

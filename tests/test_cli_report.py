@@ -3,7 +3,9 @@ Typer app that mounts them as cageverify.cli does."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import shutil
 import sys
 from pathlib import Path
 
@@ -182,9 +184,12 @@ def put(root: Path, rid: str, verdict: str, exits: int | None = None) -> ev.Evid
     code = {"pass": 0, "fail": 1, "inconclusive": 3}[verdict] if exits is None else exits
     (root / "f.txt").write_text("f\n")
     rec = ev.make(id=rid, kind="tests", command=py(f"raise SystemExit({code})"), verdict=verdict, root=root,
-                  about={"f": "f.txt"}, packages=(), code=ev.CodeVersion("a" * 40, False))
+                  about={"f": "f.txt"}, packages=(), code=CODE)
     ev.write_to(root / "ev", rec)
     return rec
+
+
+CODE = ev.CodeVersion("a" * 40, False, "2024-12-16T16:24:00+00:00")
 
 
 def case(root: Path, text: str = CASE) -> Path:
@@ -223,7 +228,7 @@ def test_check_fails_on_a_failed_record_and_strict_on_a_missing_one(root: Path) 
 @pytest.mark.parametrize(("setup", "args", "start"), [
     ("badcase", [], "error: case.toml: not TOML"),
     ("nocase", [], "error: case.toml: no such safety-case file"),
-    ("badrecord", [], "error: ev/EV-a.json: not JSON"),
+    ("evfile", [], "error: ev: not a folder"),
     ("ok", ["--root", "nowhere"], "error: nowhere: --root: not a folder"),
 ])
 @pytest.mark.parametrize("command", ["check", "build"])
@@ -232,8 +237,9 @@ def test_bad_input_is_one_line_and_exit_2(root: Path, setup: str, args: list[str
     if setup != "nocase":
         case(root, "schema = [" if setup == "badcase" else CASE)
     put(root, "EV-b", "pass")
-    if setup == "badrecord":
-        (root / "ev" / "EV-a.json").write_text("{")
+    if setup == "evfile":
+        shutil.rmtree(root / "ev")
+        (root / "ev").write_text("not a folder")
     res = invoke("report", command, "--case", "case.toml", "--evidence", "ev", *args,
                  *(["-o", "out.pdf"] if command == "build" else []))
     assert res.exit_code == 2, res.output
@@ -311,3 +317,101 @@ def test_report_check_and_strict_aliases_on_the_committed_case() -> None:
     assert "TH.continuity" in proc.stdout
     strict = run_cli("report", "--check", "--strict", cwd=repo)
     assert strict.returncode == 1 and "undeveloped" in strict.stdout
+
+
+def test_a_corrupt_record_is_named_with_its_command_and_fails_check(root: Path) -> None:
+    case(root)
+    put(root, "EV-b", "pass")
+    (root / "ev" / "EV-a.json").write_text("{")
+    for command in ("check", "build"):
+        res = invoke("report", command, "--case", "case.toml", "--evidence", "ev",
+                     *(["-o", "out.pdf"] if command == "build" else []))
+        assert res.exit_code == 1, res.output
+        assert "  EV-a missing: corrupt record: ev/EV-a.json: not JSON" in res.stdout
+        assert "    regenerate with: cageverify record --id EV-a --kind tests -- python -m pytest a" in res.stdout
+        assert not err_lines(res)
+    assert (root / "out.pdf").read_bytes().startswith(b"%PDF")
+
+
+def test_check_names_every_record_that_is_not_supported_and_the_issue_date(root: Path) -> None:
+    case(root)
+    put(root, "EV-b", "fail")
+    res = invoke("report", "check", "--case", "case.toml", "--evidence", "ev")
+    lines = res.stdout.splitlines()
+    assert "issue date: 2024-12-16 (commit aaaaaaaaaaaa)" in lines
+    assert "  EV-a missing: no evidence record" in lines
+    assert "    regenerate with: cageverify record --id EV-a --kind tests -- python -m pytest a" in lines
+    assert "  EV-b failed: verdict fail" in lines
+    doc = json.loads(invoke("report", "check", "--case", "case.toml", "--evidence", "ev", "--json").stdout)
+    assert [(r["id"], r["state"]) for r in doc["not_supported"]] == [("EV-a", "missing"), ("EV-b", "failed")]
+    assert doc["issue_date"] == "2024-12-16" and doc["provenance_problems"] == []
+
+
+def test_a_long_reason_is_one_line_cut_in_the_summary_and_whole_in_json(root: Path) -> None:
+    case(root)
+    rec = put(root, "EV-b", "fail")
+    ev.write_to(root / "ev", dataclasses.replace(rec, figures={"reason": "x " * 5000}))
+    res = invoke("report", "check", "--case", "case.toml", "--evidence", "ev")
+    (line,) = [x for x in res.stdout.splitlines() if x.startswith("  EV-b failed")]
+    assert len(line) < 400 and line.endswith("more characters)")
+    doc = json.loads(invoke("report", "check", "--case", "case.toml", "--evidence", "ev", "--json").stdout)
+    assert len(doc["not_supported"][1]["reason"]) > 10000
+
+
+def test_check_id_decides_by_the_records_named(root: Path) -> None:
+    case(root)
+    put(root, "EV-a", "pass")
+    put(root, "EV-b", "fail")
+    assert invoke("report", "check", "--case", "case.toml", "--evidence", "ev").exit_code == 1
+    res = invoke("report", "check", "--case", "case.toml", "--evidence", "ev", "--id", "EV-a")
+    assert res.exit_code == 0 and "failures: 0" in res.stdout
+    res = invoke("report", "check", "--case", "case.toml", "--evidence", "ev", "--id", "EV-a", "--id", "EV-b")
+    assert res.exit_code == 1 and "  EV-b failed: verdict fail" in res.stdout.split("failures: 1")[1]
+    res = invoke("report", "check", "--case", "case.toml", "--evidence", "ev", "--id", "EV-nope")
+    assert res.exit_code == 2 and err_lines(res) == [
+        "error: ev: --id: no evidence record EV-nope (neither in the case's catalogue nor in the folder)"]
+
+
+@pytest.mark.parametrize("command", ["check", "build", "recheck"])
+def test_an_internal_error_is_one_line_and_exit_3(root: Path, command: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    from reportlab.platypus.doctemplate import LayoutError
+
+    from cageverify.report import builder, render
+
+    case(root)
+    put(root, "EV-a", "pass")
+
+    def layout(*args: object) -> tuple[bytes, int]:
+        raise LayoutError("Flowable <Table@0x7F 17 rows x 5 cols(tallest row 2539.8)> too large on page 11")
+
+    def bug(*args: object, **kw: object) -> object:
+        raise KeyError("a bug")
+
+    if command == "build":
+        monkeypatch.setattr(render, "render", layout)
+    else:
+        monkeypatch.setattr(builder, "load_records" if command == "check" else "recheck", bug)
+        monkeypatch.setattr("cageverify.report.recheck", bug)
+    args = {"check": ["report", "check", "--case", "case.toml"], "build": ["report", "build", "--case", "case.toml",
+            "-o", "out.pdf"], "recheck": ["report", "recheck"]}[command]
+    res = invoke(*args, "--evidence", "ev")
+    assert res.exit_code == 3, res.output
+    (line,) = err_lines(res)
+    assert line.startswith("error: internal error of cageverify: ")
+    assert "Traceback" not in res.output
+    if command == "build":
+        assert line == ("error: internal error of cageverify: the PDF could not be made: LayoutError: Flowable "
+                        "<Table@0x7F 17 rows x 5 cols(tallest row 2539.8)> too large on page 11")
+        assert not (root / "out.pdf").exists()
+
+
+def test_strict_fails_on_a_record_that_is_not_reproducible(root: Path) -> None:
+    case(root)
+    put(root, "EV-a", "pass")
+    rec = put(root, "EV-b", "pass")
+    assert invoke("report", "check", "--case", "case.toml", "--evidence", "ev", "--strict").exit_code == 0
+    ev.write_to(root / "ev", dataclasses.replace(rec, reproducible=False))
+    assert invoke("report", "check", "--case", "case.toml", "--evidence", "ev").exit_code == 0
+    res = invoke("report", "check", "--case", "case.toml", "--evidence", "ev", "--strict")
+    assert res.exit_code == 1
+    assert "  EV-b not reproducible: a wall-clock guard cut a verdict short" in res.stdout.splitlines()

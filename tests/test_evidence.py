@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
+import re
 import struct
+import subprocess
 import zlib
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -299,6 +303,10 @@ def _index(git: Path, work: Path, files: dict[str, str]) -> None:
     (git / "index").write_bytes(data + hashlib.sha1(data).digest())
 
 
+STAMP = 1734366240  # 2024-12-16T16:24:00Z
+DATE = "2024-12-16T14:54:00-01:30"  # the same instant in the committer's offset
+
+
 def _repo(tmp_path: Path) -> tuple[Path, str, dict[str, str]]:
     """A repository written by hand: one commit of a.txt and d/b.txt, index and tree agreeing."""
     work = tmp_path / "repo"
@@ -313,7 +321,7 @@ def _repo(tmp_path: Path) -> tuple[Path, str, dict[str, str]]:
     sub = _obj(git, "tree", b"100644 b.txt\0" + bytes.fromhex(blobs["d/b.txt"]))
     top = _obj(git, "tree", b"100644 a.txt\0" + bytes.fromhex(blobs["a.txt"])
                + b"40000 d\0" + bytes.fromhex(sub))
-    commit = _obj(git, "commit", f"tree {top}\nauthor a <a> 0 +0000\ncommitter a <a> 0 +0000\n\nm\n".encode())
+    commit = _obj(git, "commit", f"tree {top}\nauthor a <a> 0 +0000\ncommitter a <a> {STAMP} -0130\n\nm\n".encode())
     (git / "HEAD").write_text("ref: refs/heads/main\n", encoding="utf-8")
     (git / "refs" / "heads" / "main").write_text(commit + "\n", encoding="utf-8")
     _index(git, work, blobs)
@@ -329,14 +337,14 @@ def test_code_version_outside_a_repository_is_unknown(tmp_path: Path) -> None:
 
 def test_code_version_of_a_clean_tree(tmp_path: Path) -> None:
     work, commit, _ = _repo(tmp_path)
-    assert ev.code_version(work) == ev.CodeVersion(commit, False)
-    assert ev.code_version(work / "d") == ev.CodeVersion(commit, False)  # from a subfolder
+    assert ev.code_version(work) == ev.CodeVersion(commit, False, DATE)
+    assert ev.code_version(work / "d") == ev.CodeVersion(commit, False, DATE)  # from a subfolder
 
 
 def test_code_version_sees_an_edited_tracked_file(tmp_path: Path) -> None:
     work, commit, _ = _repo(tmp_path)
     (work / "d" / "b.txt").write_bytes(b"BETA, edited\n")
-    assert ev.code_version(work) == ev.CodeVersion(commit, True)
+    assert ev.code_version(work) == ev.CodeVersion(commit, True, DATE)
 
 
 def test_code_version_sees_a_deleted_tracked_file_but_not_an_untracked_one(tmp_path: Path) -> None:
@@ -354,7 +362,7 @@ def test_code_version_sees_a_staged_change(tmp_path: Path) -> None:
     _index(work / ".git", work, blobs)  # the index now matches the file, not the commit
     future = (work / "a.txt").stat().st_mtime_ns + 2_000_000_000
     os.utime(work / ".git" / "index", ns=(future, future))
-    assert ev.code_version(work) == ev.CodeVersion(commit, True)
+    assert ev.code_version(work) == ev.CodeVersion(commit, True, DATE)
 
 
 def test_code_version_reads_packed_refs_and_a_detached_head(tmp_path: Path) -> None:
@@ -363,7 +371,7 @@ def test_code_version_reads_packed_refs_and_a_detached_head(tmp_path: Path) -> N
     (git / "refs" / "heads" / "main").unlink()
     (git / "packed-refs").write_text(f"# pack-refs with: peeled\n{commit} refs/heads/main\n",
                                      encoding="utf-8")
-    assert ev.code_version(work) == ev.CodeVersion(commit, False)
+    assert ev.code_version(work) == ev.CodeVersion(commit, False, DATE)
     (git / "HEAD").write_text(commit + "\n", encoding="utf-8")
     assert ev.code_version(work).commit == commit
 
@@ -373,11 +381,221 @@ def test_code_version_without_loose_objects_does_not_guess(tmp_path: Path) -> No
     for p in sorted((work / ".git" / "objects").rglob("*"), reverse=True):
         if p.is_file():
             p.unlink()
-    assert ev.code_version(work) == ev.CodeVersion(commit, None)
+    assert ev.code_version(work) == ev.CodeVersion(commit, None, None)
 
 
 def test_make_records_the_code_version_of_the_root(tmp_path: Path) -> None:
     work, commit, _ = _repo(tmp_path)
     rec = ev.make(id="EV-x", kind="prove", command=["true"], verdict="pass", root=work,
                   artefacts=["a.txt"], packages=())
-    assert rec.run.code == ev.CodeVersion(commit, False)
+    assert rec.run.code == ev.CodeVersion(commit, False, DATE)
+
+
+def test_code_version_leaves_out_the_outputs_of_evidence_runs(tmp_path: Path) -> None:
+    work, commit, _ = _repo(tmp_path)
+    (work / "d" / "b.txt").write_bytes(b"rewritten by an evidence run\n")
+    assert ev.code_version(work).dirty is True
+    assert ev.code_version(work, ignore=["d/b.txt"]) == ev.CodeVersion(commit, False, DATE)
+    assert ev.code_version(work, ignore=["d"]).dirty is False  # a folder covers what is in it
+    assert ev.code_version(work, ignore=["d/b"]).dirty is True  # a prefix of a name is not a folder
+    assert ev.code_version(work / "d", ignore=["b.txt"]).dirty is False  # relative to the root given
+    (work / "a.txt").write_bytes(b"an edit of the code\n")
+    assert ev.code_version(work, ignore=["d"]).dirty is True
+
+
+def test_make_does_not_count_its_own_artefacts_and_outputs_as_dirt(tmp_path: Path) -> None:
+    work, commit, _ = _repo(tmp_path)
+    (work / "d" / "b.txt").write_bytes(b"the run's output\n")
+    kw: dict[str, Any] = {"id": "EV-x", "kind": "prove", "command": ["true"], "verdict": "pass", "root": work,
+                          "packages": ()}
+    assert ev.make(**kw).run.code.dirty is True
+    assert ev.make(**kw, artefacts=["d/b.txt"]).run.code == ev.CodeVersion(commit, False, DATE)
+    assert ev.make(**kw, outputs=["d"]).run.code.dirty is False
+
+
+def _git(work: Path, *args: str) -> str:
+    env = {**os.environ, "GIT_AUTHOR_DATE": "1734366240 +0100", "GIT_COMMITTER_DATE": "1734366240 +0100",
+           "GIT_AUTHOR_NAME": "t", "GIT_AUTHOR_EMAIL": "t@t", "GIT_COMMITTER_NAME": "t",
+           "GIT_COMMITTER_EMAIL": "t@t", "GIT_CONFIG_NOSYSTEM": "1", "HOME": str(work.parent)}
+    return subprocess.run(["git", "-C", str(work), *args], check=True, capture_output=True, env=env,
+                          text=True).stdout
+
+
+def _packed_repo(tmp_path: Path) -> tuple[Path, str]:
+    """A real repository whose objects all lie in one pack, with deltas (as after a clone)."""
+    work = tmp_path / "packed"
+    work.mkdir()
+    _git(work, "init", "-q", "-b", "main")
+    lines = [f"line {i}: {'x' * (i % 17)}\n" for i in range(400)]
+    (work / "sub").mkdir()
+    for k in range(3):  # three similar versions: the pack stores deltas between them
+        lines[k * 50] = f"changed in commit {k}\n"
+        (work / "big.txt").write_text("".join(lines), encoding="utf-8")
+        (work / "sub" / f"f{k}.txt").write_text(f"file {k}\n", encoding="utf-8")
+        _git(work, "add", "-A")
+        _git(work, "commit", "-q", "-m", f"c{k}")
+    _git(work, "repack", "-a", "-d", "-f", "--depth=10", "--window=10", "-q")
+    _git(work, "prune-packed")
+    assert not [p for p in (work / ".git" / "objects").glob("??/*")], "objects left loose"
+    return work, _git(work, "rev-parse", "HEAD").strip()
+
+
+def test_code_version_reads_pack_files(tmp_path: Path) -> None:
+    work, commit = _packed_repo(tmp_path)
+    assert ev.code_version(work) == ev.CodeVersion(commit, False, "2024-12-16T17:24:00+01:00")
+    (work / "sub" / "f0.txt").write_text("edited\n", encoding="utf-8")
+    assert ev.code_version(work).dirty is True
+    _git(work, "checkout", "-q", "--", "sub/f0.txt")
+    _git(work, "rm", "-q", "--cached", "sub/f1.txt")  # staged: the index no longer matches the commit
+    assert ev.code_version(work).dirty is True
+
+
+def test_every_packed_object_reads_as_git_reads_it(tmp_path: Path) -> None:
+    work, _ = _packed_repo(tmp_path)
+    (pack,) = (work / ".git" / "objects" / "pack").glob("*.idx")
+    rows = [line.split() for line in _git(work, "verify-pack", "-v", str(pack)).splitlines()]
+    objects = [(r[0], r[1], len(r) > 5) for r in rows if len(r) >= 5 and len(r[0]) == 40]
+    assert any(delta for _, _, delta in objects), "the pack holds no delta: the test would prove little"
+    store = ev._Objects(work / ".git", 20)
+    for sha, kind, _ in objects:
+        body = subprocess.run(["git", "-C", str(work), "cat-file", kind, sha], check=True,
+                              capture_output=True).stdout
+        assert store.read(sha) == (kind, body), sha
+    assert store.read("0" * 40) is None
+
+
+# ------------------------------------------------------------------ budgets, reproducibility, digest lists
+
+
+def test_budgets_and_reproducibility_round_trip(tree: Path) -> None:
+    rec = _record(tree, budgets={"z3_rlimit": 250000, "paving": {"boxes": 2000}, "seeds": [0, 1]},
+                  reproducible=False)
+    back = ev.load(ev.write_to(tree / "evidence", rec))
+    assert back == rec
+    assert back.budgets == {"z3_rlimit": 250000, "paving": {"boxes": 2000}, "seeds": [0, 1]}
+    assert back.reproducible is False
+    doc = json.loads(ev.dumps(rec))
+    assert doc["budgets"]["paving"] == {"boxes": 2000} and doc["reproducible"] is False
+
+
+def test_an_old_record_without_budgets_or_date_reads_with_the_defaults(tree: Path) -> None:
+    doc = _good_doc(tree)
+    for key in ("budgets", "reproducible"):
+        doc.pop(key)
+    doc["run"]["code"].pop("date")  # type: ignore[index, attr-defined]
+    path = tree / "old.json"
+    path.write_text(json.dumps(doc), encoding="utf-8")
+    rec = ev.load(path)
+    assert rec.budgets == {} and rec.reproducible is True and rec.run.code.date is None
+
+
+@pytest.mark.parametrize(("edit", "field", "problem"), [
+    (lambda d: d.update(budgets=[1]), "budgets", "must be an object"),
+    (lambda d: d.update(reproducible="no"), "reproducible", "true or false"),
+    (lambda d: d["run"]["code"].update(date="yesterday"), "run.code.date", "ISO 8601"),
+    (lambda d: d["artefacts"][0].update(lists="yes"), "artefacts[0].lists", "true or false"),
+])
+def test_bad_new_fields_are_named(tree: Path, edit: object, field: str, problem: str) -> None:
+    doc = _good_doc(tree)
+    edit(doc)  # type: ignore[operator]
+    path = tree / "bad.json"
+    path.write_text(json.dumps(doc), encoding="utf-8")
+    with pytest.raises(ev.EvidenceError) as e:
+        ev.load(path)
+    assert (e.value.field, e.value.source) == (field, str(path))
+    assert problem in e.value.problem
+
+
+def test_make_refuses_budgets_that_are_not_json(tree: Path) -> None:
+    with pytest.raises(ev.EvidenceError) as e:
+        _record(tree, budgets={"guard_s": float("inf")})
+    assert e.value.field == "budgets.guard_s"
+
+
+def _traces(tree: Path, n: int = 3) -> list[str]:
+    (tree / "traces").mkdir(exist_ok=True)
+    for i in range(n):
+        (tree / "traces" / f"t{i}.parquet").write_bytes(bytes([i]) * 100)
+    return [f"traces/t{i}.parquet" for i in range(n)]
+
+
+def _listed_record(tree: Path) -> ev.Evidence:
+    files = _traces(tree)
+    ev.write_digests(tree / "out" / "audit.json", tree, files, details={files[0]: {"rows": 7500, "clean": True}},
+                     about="the traces")
+    return _record(tree, artefacts=["out/audit.json"], digest_lists=["out/audit.json"], about={})
+
+
+def test_a_digest_list_names_each_file_with_its_sha256(tree: Path) -> None:
+    rec = _listed_record(tree)
+    assert rec.artefacts[0].lists and json.loads(ev.dumps(rec))["artefacts"][0]["lists"] is True
+    doc = json.loads((tree / "out" / "audit.json").read_text(encoding="utf-8"))
+    assert doc["files"][0] == {"path": "traces/t0.parquet", "sha256": _sha(bytes([0]) * 100), "rows": 7500,
+                               "clean": True}
+    assert ev.read_digests(tree / "out" / "audit.json") == [
+        (f"traces/t{i}.parquet", _sha(bytes([i]) * 100)) for i in range(3)]
+
+
+def test_listed_files_are_checked_when_present_and_may_be_absent(tree: Path) -> None:
+    rec = _listed_record(tree)
+    assert ev.status(rec, tree).state is ev.State.SUPPORTED and not ev.status(rec, tree).notes
+    (tree / "traces" / "t1.parquet").unlink()
+    st = ev.status(rec, tree)
+    assert st.state is ev.State.SUPPORTED
+    assert st.notes == ("1 of 3 files listed in out/audit.json are not present (not kept in the repository; "
+                        "each is checked against its digest when regenerated)",)
+    (tree / "traces" / "t2.parquet").write_bytes(b"regenerated, but differently")
+    st = ev.status(rec, tree)
+    assert st.state is ev.State.STALE
+    assert st.reasons == (f"traces/t2.parquet (listed in out/audit.json) changed: sha256 "
+                          f"{_sha(bytes([2]) * 100)[:12]} -> {_sha(b'regenerated, but differently')[:12]}",)
+
+
+def test_an_edited_digest_list_makes_the_record_stale(tree: Path) -> None:
+    rec = _listed_record(tree)
+    (tree / "out" / "audit.json").write_text('{"kind": "cageverify.digests", "schema": 1, "files": []}\n')
+    st = ev.status(rec, tree)
+    assert st.state is ev.State.STALE and "artefact out/audit.json changed" in st.reason()
+
+
+def test_an_unreadable_digest_list_is_missing_not_a_crash(tree: Path) -> None:
+    rec = _record(tree)
+    art = rec.artefacts[0]  # out/ledger.json: not a digest list, yet marked as one
+    broken = dataclasses.replace(rec, artefacts=(dataclasses.replace(art, lists=True),))
+    st = ev.status(broken, tree)
+    assert st.state is ev.State.MISSING
+    assert st.reasons[0].startswith("digest list out/ledger.json cannot be read: ")
+
+
+def test_make_refuses_a_digest_list_it_cannot_read_or_that_is_no_artefact(tree: Path) -> None:
+    with pytest.raises(ev.EvidenceError, match="not a digest list"):
+        _record(tree, digest_lists=["out/ledger.json"])
+    _listed_record(tree)
+    with pytest.raises(ev.EvidenceError) as e:
+        _record(tree, artefacts=[], digest_lists=["out/audit.json"])
+    assert e.value.field == "digest_lists"
+
+
+@pytest.mark.parametrize(("text", "problem"), [
+    ('{"kind": "other", "schema": 1, "files": []}', "not a digest list"),
+    ('{"kind": "cageverify.digests", "schema": 2, "files": []}', "unsupported schema"),
+    ('{"kind": "cageverify.digests", "schema": 1, "files": [{"path": "a"}]}', "missing"),
+    ('{"kind": "cageverify.digests", "schema": 1, "files": [{"path": "../a", "sha256": "' + "0" * 64 + '"}]}',
+     "relative path"),
+    ("[", "not a readable digest list"),
+])
+def test_read_digests_names_what_is_wrong(tmp_path: Path, text: str, problem: str) -> None:
+    (tmp_path / "d.json").write_text(text, encoding="utf-8")
+    with pytest.raises(ev.EvidenceError, match=re.escape(problem)):
+        ev.read_digests(tmp_path / "d.json")
+
+
+def test_write_digests_refuses_folders_duplicates_and_reserved_details(tree: Path) -> None:
+    files = _traces(tree)
+    with pytest.raises(ev.EvidenceError, match="names files, not folders"):
+        ev.write_digests(tree / "d.json", tree, ["traces"])
+    with pytest.raises(ev.EvidenceError, match="listed twice"):
+        ev.write_digests(tree / "d.json", tree, [files[0], tree / files[0]])
+    with pytest.raises(ev.EvidenceError, match="reserved"):
+        ev.write_digests(tree / "d.json", tree, files, details={files[0]: {"sha256": "x"}})
+    assert not (tree / "d.json").exists()

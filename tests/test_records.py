@@ -223,6 +223,26 @@ def test_audit_records_the_counts_and_the_traces(root: Path) -> None:
     assert with_spec.about["spec"].path == "cageverify/specs/kuutti2021.toml"
 
 
+def test_audit_with_a_digest_list_cites_it_instead_of_the_traces(root: Path) -> None:
+    trace = _trace(root)
+    rel = trace.relative_to(root).as_posix()
+    rec = records.audit(root / "evidence", [run_audit(trace)], spec=None, command=["cageverify", "audit", rel],
+                        digests="campaigns/x/audit.json")
+    reload(root, rec, root / "evidence")
+    assert [(a.path, a.lists) for a in rec.artefacts] == [("campaigns/x/audit.json", True)]
+    doc = json.loads((root / "campaigns" / "x" / "audit.json").read_text(encoding="utf-8"))
+    (row,) = doc["files"]
+    assert row["path"] == rel and row["sha256"] == ev.sha256_file(trace)
+    assert row["clean"] is True and row["rows"] == rec.figures["rows"] and row["violations"] == {}
+    assert row["collisions"] == 0 and "interventions" in row
+    assert ev.status(rec, root).state is State.SUPPORTED
+    trace.unlink()  # a fresh clone: the trace is not kept, the record still stands
+    st = ev.status(rec, root)
+    assert st.state is State.SUPPORTED and st.notes
+    trace.write_bytes(b"regenerated differently")
+    assert ev.status(rec, root).state is State.STALE
+
+
 def test_an_audit_finding_fails_the_record_with_where_it_was(root: Path) -> None:
     trace = _trace(root)
     rel = trace.relative_to(root).as_posix()
@@ -334,7 +354,7 @@ def test_a_tiny_naturalistic_campaign_is_recorded_and_supports_its_claim(root: P
     assert rec.verdict is (Verdict.FAIL if collided else Verdict.PASS)
     assert [(c.name, c.verdict) for c in rec.checks] == [("idm", rec.verdict)]
     assert {a.path for a in rec.artefacts} == {*(f"campaigns/nat/table.{x}" for x in ("md", "csv", "json")),
-                                               "campaigns/nat/headway.png"}
+                                               "campaigns/nat/headway.png", "campaigns/nat/campaign.json"}
     assert [a.caption for a in rec.artefacts if a.path.endswith(".png")] != [""]
     assert {r: fp.path for r, fp in rec.about.items()} == {
         "spec": "cageverify/specs/kuutti2021.toml", "scenarios": "cageverify/campaigns/naturalistic.toml",
@@ -422,7 +442,8 @@ def test_an_ncap_campaign_is_recorded_with_a_table_per_policy(root: Path) -> Non
     assert t.rows[0][:3] == ("idm", len(ncap.cases()), off) and t.rows[0][4] == on
     assert rec.about["scenarios"].path == "cageverify/scenarios/ncap"
     assert {"spec", "code.sim", "code.campaign.ncap", "code.rules"} <= set(rec.about)
-    assert {a.path for a in rec.artefacts} == {"campaigns/ncap/ncap.json", "campaigns/ncap/ncap.md"}
+    assert {a.path for a in rec.artefacts} == {"campaigns/ncap/ncap.json", "campaigns/ncap/ncap.md",
+                                               "campaigns/ncap/campaign.json"}
     # the verdict is about the cage on: the policy alone hitting a target fails only its own check
     hit = {**doc["policies"]["idm"]["cage_off"][0], "impact": True, "impact_speed_kmh": 12.5}
     alone = {**doc, "policies": {"idm": {"cage_off": [hit, *doc["policies"]["idm"]["cage_off"][1:]],
@@ -482,6 +503,17 @@ def test_envelope_verdict_from_the_cell_counts(root: Path, counts: dict[str, int
     assert {"code.analysis.envelope", "code.analysis.bmc", "spec"} <= set(rec.about)
 
 
+def test_envelope_cites_the_counterexamples_and_the_standstill_query_beside_its_result(root: Path) -> None:
+    out = root / "env"
+    (out / "counterexamples" / "cell0001").mkdir(parents=True)
+    (out / "counterexamples" / "cell0001" / "scenario.toml").write_text("x = 1\n")
+    (out / "envelope.json").write_text("{}")
+    (out / "standstill.json").write_text("[]")
+    rec = records.envelope(root / "evidence", out / "envelope.json", {"refuted": 1}, spec=None,
+                           command=["cageverify", "envelope"])
+    assert [a.path for a in rec.artefacts] == ["env/envelope.json", "env/standstill.json", "env/counterexamples"]
+
+
 def test_envelope_checks_and_bad_summaries(root: Path) -> None:
     (root / "env.json").write_text("{}")
     rec = records.envelope(root / "evidence", root / "env.json",
@@ -516,3 +548,81 @@ def test_repair_records_the_repaired_specs_proof_and_goes_stale_with_its_spec(ro
     (root / "repaired.toml").write_text((root / "repaired.toml").read_text() + "# edited\n")
     st = ev.status(rec, root)
     assert st.state is ev.State.STALE and any("repaired.toml" in r for r in st.reasons)
+
+
+# ------------------------------------------------------------------ what every record shares
+
+
+def test_budgets_and_reproducibility_are_recorded_as_given(root: Path) -> None:
+    rec = records.write_record(root / "evidence", id="EV-envelope", kind=Kind.ENVELOPE, command=["cageverify"],
+                               verdict=Verdict.INCONCLUSIVE, title="t", about={},
+                               budgets={"z3_rlimit": 250000, "paving_boxes": 2000}, reproducible=False)
+    back = reload(root, rec, root / "evidence")
+    assert back.budgets == {"z3_rlimit": 250000, "paving_boxes": 2000} and back.reproducible is False
+    plain = records.write_record(root / "ev2", id="EV-x", kind=Kind.TESTS, command=["cageverify"],
+                                 verdict=Verdict.PASS, title="t", about={})
+    assert plain.budgets == {} and plain.reproducible is True
+
+
+def _git(root: Path, *args: str) -> None:
+    import os
+    import subprocess
+
+    env = {**os.environ, "GIT_AUTHOR_NAME": "t", "GIT_AUTHOR_EMAIL": "t@t", "GIT_COMMITTER_NAME": "t",
+           "GIT_COMMITTER_EMAIL": "t@t", "GIT_CONFIG_NOSYSTEM": "1", "HOME": str(root)}
+    subprocess.run(["git", "-C", str(root), *args], check=True, capture_output=True, env=env)
+
+
+def test_an_evidence_run_started_on_a_clean_commit_stays_clean(root: Path) -> None:
+    """make evidence rewrites the evidence folder and earlier records' artefacts (tracked files):
+    neither makes a later record dirty; an edit of anything else does."""
+    (root / "out").mkdir()
+    (root / "out" / "ledger.json").write_text('{"v": 1}\n')
+    (root / "evidence").mkdir()
+    _git(root, "init", "-q")
+    _git(root, "add", "-A")
+    _git(root, "commit", "-q", "-m", "clean")
+    first = records.write_record(root / "evidence", id="EV-a", kind=Kind.PROVE, command=["cageverify", "prove"],
+                                 verdict=Verdict.PASS, title="a", about={}, artefacts=["out/ledger.json"])
+    assert first.run.code.dirty is False and first.run.code.date is not None
+    _git(root, "add", "-A")
+    _git(root, "commit", "-q", "-m", "the first record")
+    (root / "out" / "ledger.json").write_text('{"v": 2}\n')  # an earlier record's artefact, rewritten
+    ev.write_to(root / "evidence", ev.make(id="EV-a", kind="prove", command=["cageverify"], verdict="pass",
+                                           root=root, artefacts=["out/ledger.json"], packages=()))
+    later = records.write_record(root / "evidence", id="EV-b", kind=Kind.TESTS, command=["cageverify"],
+                                 verdict=Verdict.PASS, title="b", about={})
+    assert later.run.code.dirty is False
+    (root / "specs" / "clean.toml").write_text("# edited\n")  # a tracked input, not an output
+    edited = records.write_record(root / "evidence", id="EV-c", kind=Kind.TESTS, command=["cageverify"],
+                                  verdict=Verdict.PASS, title="c", about={})
+    assert edited.run.code.dirty is True
+
+
+def test_the_commands_with_work_budgets_pass_them_into_their_record(root: Path) -> None:
+    spec = specmod.load("specs/clean.toml")
+    rep = prover.prove(spec)
+    rec = records.prove(root / "evidence", rep, spec, command=["cageverify", "prove"],
+                        budgets={"z3_rlimit": 1000000}, reproducible=False)
+    back = reload(root, rec, root / "evidence")
+    assert back.budgets == {"z3_rlimit": 1000000} and back.reproducible is False
+    (root / "env.json").write_text("{}")
+    env = records.envelope(root / "evidence", "env.json", {"refuted": 1}, spec=None, command=["cageverify"],
+                           budgets={"paving_budget": 2000})
+    assert env.budgets == {"paving_budget": 2000} and env.reproducible is True
+
+
+def test_cageverify_audit_digests_writes_the_list_the_record_cites(root: Path) -> None:
+    from typer.testing import CliRunner
+
+    from cageverify.cli import app
+
+    rel = _trace(root).relative_to(root).as_posix()
+    res = CliRunner().invoke(app, ["audit", rel, "--digests", "campaigns/x/audit.json"])
+    assert res.exit_code == 2 and res.stderr.strip() == (
+        "error: campaigns/x/audit.json: --digests: only with --evidence (the digest list is what the record cites)")
+    res = CliRunner().invoke(app, ["audit", rel, "--digests", "campaigns/x/audit.json", "--evidence", "evidence"])
+    assert res.exit_code == 0, res.output
+    rec = ev.load(root / "evidence" / "EV-audit.json")
+    assert [(a.path, a.lists) for a in rec.artefacts] == [("campaigns/x/audit.json", True)]
+    assert ev.read_digests(root / "campaigns" / "x" / "audit.json") == [(rel, ev.sha256_file(root / rel))]

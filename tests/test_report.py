@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import shutil
@@ -24,6 +25,7 @@ pdfium = pytest.importorskip("pypdfium2")
 REPO = Path(__file__).resolve().parent.parent
 REAL_CASE = REPO / "reports" / "safety_case.toml"
 CEX = "TH.metric=8/5, left=1/5, right=0"
+CODE = ev.CodeVersion("a" * 40, False, "2024-12-16T16:24:00+00:00")
 
 CASE = """
 schema = 1
@@ -157,8 +159,7 @@ def make_sample(root: Path) -> tuple[Path, Path]:
     (root / "ledger.json").write_text('{"results": []}\n', encoding="utf-8")
     _png(root / "curves.png")
     evd = root / "evidence"
-    common: dict[str, Any] = {"root": root, "about": {"spec": "spec.toml"},
-                              "code": ev.CodeVersion("a" * 40, False), "packages": ("numpy",)}
+    common: dict[str, Any] = {"root": root, "about": {"spec": "spec.toml"}, "code": CODE, "packages": ("numpy",)}
     ev.write_to(evd, ev.make(
         id="EV-prove-sample", kind="prove", command=["cageverify", "prove", "spec.toml"], verdict="fail",
         title="z3 verdicts of the sample spec", figures={"proved": 1, "refuted": 1, "seconds": 0.5},
@@ -551,3 +552,236 @@ def test_the_pdf_of_a_large_argument_has_every_diagram(tmp_path: Path) -> None:
     assert "Diagram 2: the argument from" in text
     for i in range(15):
         assert f"G{i}" in text
+
+
+# ------------------------------------------------------------------ any state of the evidence, no crash
+
+
+def _audit_of_many_traces(root: Path, evd: Path, n: int = 150) -> ev.Evidence:
+    """EV-audit-sample as the real EV-audit was: the traces themselves as artefacts."""
+    (root / "traces").mkdir()
+    paths = []
+    for i in range(n):
+        (root / "traces" / f"seed{1000000 + i}.parquet").write_bytes(bytes([i % 256]) * 64)
+        paths.append(f"traces/seed{1000000 + i}.parquet")
+    rec = ev.make(id="EV-audit-sample", kind="audit", command=["cageverify", "audit", *paths], verdict="pass",
+                  root=root, artefacts=paths, code=CODE, packages=())
+    ev.write_to(evd, rec)
+    return rec
+
+
+def test_a_reason_taller_than_a_page_is_cut_in_its_cell_and_given_in_full_in_the_annex(tmp_path: Path) -> None:
+    """The fresh-clone crash: 150 absent traces made a reason of about 15,000 characters, one table
+    cell taller than a page (ReportLab's LayoutError)."""
+    case, evd = make_sample(tmp_path)
+    _audit_of_many_traces(tmp_path, evd)
+    shutil.rmtree(tmp_path / "traces")
+    res = builder.build(case, evd, tmp_path / "case.pdf", tmp_path)
+    reason = res.evidence["EV-audit-sample"].reason()
+    assert res.evidence["EV-audit-sample"].state is ev.State.MISSING and len(reason) > 10000
+    text = pdf_text(res.path)
+    flat = " ".join(text.split())
+    assert "annex note A1" in flat
+    assert "12 Annex: full texts" in text
+    # the last trace is only in the annex: every absent trace is named there
+    assert flat.count("traces/seed1000149.parquet is absent") == 1
+    assert "traces/seed1000000.parquet is absent" in flat
+
+
+def test_a_corrupt_record_is_named_with_the_command_that_regenerates_it(tmp_path: Path) -> None:
+    case, evd = make_sample(tmp_path)
+    (evd / "EV-ncap-sample.json").write_text("{ not json", encoding="utf-8")
+    ev.write(evd / "EV-stray.json", ev.load(evd / "EV-audit-sample.json"))  # its id is not its name
+    res = builder.build(case, evd, tmp_path / "case.pdf", tmp_path)
+    st = res.evidence["EV-ncap-sample"]
+    assert st.state is ev.State.MISSING and st.reason().startswith("corrupt record: ")
+    assert "not JSON" in st.reason()
+    assert res.evidence["EV-stray"].state is ev.State.MISSING
+    assert res.failures[0] == (f"EV-ncap-sample corrupt: {res.corrupt['EV-ncap-sample']}; regenerate with: "
+                               "cageverify evaluate ncap idm --evidence evidence")
+    assert any(f.startswith("EV-stray corrupt: ") and "does not match its file name" in f for f in res.failures)
+    assert not res.ok
+    text = " ".join(pdf_text(res.path).split())
+    assert "corrupt record" in text and "cageverify evaluate ncap idm --evidence evidence" in text
+
+
+def test_a_record_of_the_wrong_kind_counts_as_corrupt(tmp_path: Path) -> None:
+    case, evd = make_sample(tmp_path)
+    rec = ev.load(evd / "EV-audit-sample.json")
+    ev.write_to(evd, dataclasses.replace(rec, kind=ev.Kind.PROVE))
+    res = builder.check(case, evd, tmp_path)
+    assert res.evidence["EV-audit-sample"].state is ev.State.MISSING
+    assert "expects audit" in res.evidence["EV-audit-sample"].reason()
+
+
+def test_a_layout_failure_is_a_report_error_and_writes_nothing(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from reportlab.platypus.doctemplate import LayoutError
+
+    from cageverify.report import render
+
+    case, evd = make_sample(tmp_path)
+
+    def fail(*args: object) -> tuple[bytes, int]:
+        raise LayoutError("Flowable <Table> too large on page 11\nin frame 'f'")
+
+    monkeypatch.setattr(render, "render", fail)
+    with pytest.raises(builder.ReportError) as e:
+        builder.build(case, evd, tmp_path / "case.pdf", tmp_path)
+    assert str(e.value) == ("the PDF could not be made: LayoutError: Flowable <Table> too large on page 11 "
+                            "in frame 'f'")
+    assert not (tmp_path / "case.pdf").exists()
+
+
+# ------------------------------------------------------------------ provenance: one clean commit, its date
+
+
+def test_the_issue_date_is_the_date_of_the_one_clean_commit(sample: tuple[Path, builder.BuildResult, str]) -> None:
+    _, res, text = sample
+    assert res.provenance == builder.Provenance("a" * 40, "2024-12-16T16:24:00+00:00", ())
+    assert res.provenance.issue_date == "2024-12-16"
+    flat = " ".join(text.split())
+    assert f"Issue date: 2024-12-16 (the date of commit {'a' * 12}, from which all the evidence comes)" in flat
+    man = json.loads(pypdf.PdfReader(str(res.path)).attachments[MANIFEST_NAME][0])
+    assert man["provenance"] == {"commit": "a" * 40, "commit_date": "2024-12-16T16:24:00+00:00",
+                                 "issue_date": "2024-12-16", "problems": []}
+
+
+def _recode(evd: Path, rid: str, code: ev.CodeVersion) -> None:
+    rec = ev.load(evd / f"{rid}.json")
+    ev.write_to(evd, dataclasses.replace(rec, run=dataclasses.replace(rec.run, code=code)))
+
+
+@pytest.mark.parametrize(("code", "problem"), [
+    (ev.CodeVersion("b" * 40, False, "2024-12-17T09:00:00+00:00"), "the evidence comes from 2 commits: "
+     "aaaaaaaaaaaa (EV-audit-sample); bbbbbbbbbbbb (EV-prove-sample)"),
+    (dataclasses.replace(CODE, dirty=True), "run on a dirty tree (tracked files differed from the commit): "
+     "EV-prove-sample"),
+    (dataclasses.replace(CODE, dirty=None), "whether the tree was clean is not recorded: EV-prove-sample"),
+    (ev.CodeVersion(), "not run in a git checkout (commit unknown): EV-prove-sample"),
+])
+def test_evidence_not_from_one_clean_commit_gives_no_issue_date(tmp_path: Path, code: ev.CodeVersion,
+                                                                problem: str) -> None:
+    case, evd = make_sample(tmp_path)
+    _recode(evd, "EV-prove-sample", code)
+    lax = builder.check(case, evd, tmp_path)
+    assert lax.provenance.issue_date is None
+    assert problem in lax.provenance.problems
+    assert not any(f.startswith("provenance") for f in lax.failures)  # only --strict fails on it
+    strict = builder.check(case, evd, tmp_path, strict=True)
+    assert f"provenance: {problem}" in strict.failures
+    res = builder.build(case, evd, tmp_path / "case.pdf", tmp_path)
+    assert "Issue date: none" in " ".join(pdf_text(res.path).split())
+
+
+def test_records_that_do_not_name_their_commit_date_leave_the_case_undated(tmp_path: Path) -> None:
+    case, evd = make_sample(tmp_path)
+    for rid in ("EV-prove-sample", "EV-audit-sample"):
+        _recode(evd, rid, ev.CodeVersion("a" * 40, False))
+    prov = builder.check(case, evd, tmp_path).provenance
+    assert prov.issue_date is None and prov.commit == "a" * 40
+    assert prov.problems == ("the date of the commit is not recorded (records made before cageverify recorded "
+                             "it): EV-audit-sample, EV-prove-sample",)
+
+
+def test_no_record_no_issue_date() -> None:
+    assert builder.provenance({}).problems == ("no evidence record: nothing to date the case by",)
+
+
+# ------------------------------------------------------------------ reproducibility and budgets
+
+
+def test_strict_fails_on_a_record_a_wall_clock_guard_cut_short(tmp_path: Path) -> None:
+    case, evd = make_sample(tmp_path)
+    rec = ev.load(evd / "EV-audit-sample.json")
+    ev.write_to(evd, dataclasses.replace(rec, reproducible=False, budgets={"z3_rlimit": 1000}))
+    lax = builder.check(case, evd, tmp_path)
+    assert not any("reproducible" in f for f in lax.failures)
+    strict = builder.check(case, evd, tmp_path, strict=True)
+    assert "EV-audit-sample not reproducible: a wall-clock guard cut a verdict short" in strict.failures
+    res = builder.build(case, evd, tmp_path / "case.pdf", tmp_path)
+    flat = " ".join(pdf_text(res.path).split())
+    assert "a wall-clock guard cut a verdict short" in flat and '"z3_rlimit": 1000' in flat
+
+
+def _rewriter(evd: Path, rid: str, **changes: Any) -> Any:
+    def rewrite(argv: Sequence[str]) -> None:
+        old = ev.load(evd / f"{rid}.json")
+        ev.write_to(evd, dataclasses.replace(old, **{k: (v(old) if callable(v) else v) for k, v in changes.items()}))
+    return rewrite
+
+
+@pytest.mark.parametrize(("changes", "reason"), [
+    ({"figures": lambda r: {**r.figures, "proved": 2}}, "figure proved: 1 -> 2"),
+    ({"figures": lambda r: {**r.figures, "proved": 1.0}}, "figure proved: 1 -> 1.0"),
+    ({"budgets": {"z3_rlimit": 5}}, 'budgets {} -> {"z3_rlimit":5}: not the same run'),
+    ({"reproducible": False}, "the re-run was cut short by a wall-clock guard (not reproducible)"),
+    ({"checks": lambda r: (*r.checks, ev.Check("new", ev.Verdict.PASS))}, "check new is new"),
+])
+def test_recheck_reproduces_counts_budgets_and_checks_exactly(tmp_path: Path, changes: dict[str, Any],
+                                                              reason: str) -> None:
+    _, evd = make_sample(tmp_path)
+    run = FakeRunner({"prove": 1, "audit": 0}, _rewriter(evd, "EV-prove-sample", **changes))
+    out = {o.id: o for o in builder.recheck(evd, tmp_path, run=run, ids=["EV-prove-sample"])}
+    assert not out["EV-prove-sample"].holds
+    assert out["EV-prove-sample"].reasons == (reason,)
+
+
+def test_a_record_that_is_not_reproducible_cannot_be_rechecked(tmp_path: Path) -> None:
+    _, evd = make_sample(tmp_path)
+    rec = ev.load(evd / "EV-prove-sample.json")
+    ev.write_to(evd, dataclasses.replace(rec, reproducible=False))
+    run = FakeRunner({"prove": 1, "audit": 0})
+    (out,) = builder.recheck(evd, tmp_path, run=run, ids=["EV-prove-sample"])
+    assert not out.holds and out.returncode is None and "not reproducible" in out.reasons[0]
+    assert run.calls == []
+
+
+def test_recheck_names_a_corrupt_record(tmp_path: Path) -> None:
+    _, evd = make_sample(tmp_path)
+    (evd / "EV-ncap-sample.json").write_text("[]", encoding="utf-8")
+    out = {o.id: o for o in builder.recheck(evd, tmp_path, run=FakeRunner({"prove": 1, "audit": 0}))}
+    assert not out["EV-ncap-sample"].holds and out["EV-ncap-sample"].reasons[0].startswith("corrupt record: ")
+    assert out["EV-audit-sample"].holds and out["EV-prove-sample"].holds
+
+
+# ------------------------------------------------------------------ files not kept, and the committed case
+
+
+def test_a_digest_list_gives_the_same_pdf_with_or_without_the_files_it_names(tmp_path: Path) -> None:
+    case, evd = make_sample(tmp_path)
+    (tmp_path / "traces").mkdir()
+    files = []
+    for i in range(3):
+        (tmp_path / "traces" / f"t{i}.parquet").write_bytes(bytes([i]) * 50)
+        files.append(f"traces/t{i}.parquet")
+    ev.write_digests(tmp_path / "audit.json", tmp_path, files)
+    ev.write_to(evd, ev.make(id="EV-audit-sample", kind="audit", command=["cageverify", "audit", *files],
+                             verdict="pass", root=tmp_path, artefacts=["audit.json"], digest_lists=["audit.json"],
+                             code=CODE, packages=()))
+    present = builder.build(case, evd, tmp_path / "present.pdf", tmp_path)
+    shutil.rmtree(tmp_path / "traces")  # a fresh clone: the traces are not committed
+    absent = builder.build(case, evd, tmp_path / "absent.pdf", tmp_path)
+    assert present.evidence["EV-audit-sample"].state is absent.evidence["EV-audit-sample"].state \
+        is ev.State.SUPPORTED
+    assert absent.evidence["EV-audit-sample"].notes
+    assert present.path.read_bytes() == absent.path.read_bytes()
+    assert "digest list of 3 files not kept in the repository" in " ".join(pdf_text(absent.path).split())
+    (tmp_path / "traces").mkdir()
+    (tmp_path / "traces" / "t1.parquet").write_bytes(b"regenerated differently")
+    stale = builder.build(case, evd, tmp_path / "stale.pdf", tmp_path)
+    assert stale.evidence["EV-audit-sample"].state is ev.State.STALE
+    assert "traces/t1.parquet (listed in audit.json) changed" in " ".join(pdf_text(stale.path).split())
+
+
+def test_the_committed_pdf_is_what_a_fresh_clone_builds(tmp_path: Path) -> None:
+    """`cageverify report build` on a fresh clone reproduces reports/safety_case.pdf byte for byte,
+    and no record the case cites is missing there (rebuild it with `make report` after a change)."""
+    from tests.checkout import fresh_copy
+
+    root = fresh_copy(tmp_path / "clone")
+    res = builder.build(root / "reports" / "safety_case.toml", root / "reports" / "evidence", tmp_path / "case.pdf",
+                        root)
+    missing = [f"{rid}: {st.reason()[:200]}" for rid, st in res.evidence.items() if st.state is ev.State.MISSING]
+    assert not missing, missing
+    assert res.path.read_bytes() == (REPO / "reports" / "safety_case.pdf").read_bytes(), (
+        "reports/safety_case.pdf is not what `cageverify report build` makes from the repository: run `make report`")

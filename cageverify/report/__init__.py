@@ -4,11 +4,15 @@
 from cageverify.report.builder import (
     BuildResult,
     CheckResult,
+    Provenance,
     RecheckOutcome,
+    ReportError,
     build,
     check,
     digest,
+    provenance,
     recheck,
 )
 
-__all__ = ["BuildResult", "CheckResult", "RecheckOutcome", "build", "check", "digest", "recheck"]
+__all__ = ["BuildResult", "CheckResult", "Provenance", "RecheckOutcome", "ReportError", "build", "check", "digest",
+           "provenance", "recheck"]

@@ -7,24 +7,35 @@
   longer hold.
 
 *Failures*: by default the items the evidence contradicts or no longer
-matches (a solution failed or stale); with ``strict`` every goal, strategy and
-solution that is not supported, whatever the reason (missing, inconclusive,
-undeveloped included). A missing record is never a crash: it shows as
-missing, with the command that would produce it.
+matches (a solution failed or stale) and every record file that cannot be read;
+with ``strict`` also every goal, strategy and solution that is not supported,
+whatever the reason (missing, inconclusive, undeveloped included), every record
+a wall-clock guard cut short (``reproducible`` false), and every provenance
+problem (:func:`provenance`: evidence from a dirty tree, or from more than one
+commit). A missing or corrupt record is never a crash: it shows as missing,
+with the command that regenerates it; anything else that goes wrong while the
+PDF is made is a :class:`ReportError` (an internal error, exit 3), never a
+traceback.
+
+*Issue date*: the case is issued on the date of the commit all its evidence
+comes from (each record names its commit and that commit's date). Evidence from
+several commits or from a dirty tree gives no issue date, and says why.
 """
 
 from __future__ import annotations
 
 import hashlib
+import json
 import logging
+import shlex
 import subprocess
 import sys
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from cageverify import evidence as ev
-from cageverify.errors import InputError
+from cageverify.errors import CageverifyError, InputError
 from cageverify.io import atomic_write_bytes
 from cageverify.report import gsn, render
 from cageverify.report.gsn import Assessment, Case, ElementType, NodeState, NodeStatus
@@ -38,6 +49,66 @@ EXIT_CODE = {ev.Verdict.PASS: 0, ev.Verdict.FAIL: 1, ev.Verdict.INCONCLUSIVE: 3}
 Runner = Callable[[Sequence[str], Path], int]
 
 
+class ReportError(CageverifyError):
+    """The PDF could not be made from inputs that were read without error: a bug of
+    cageverify (the CLI's exit code 3), never the user's fault."""
+
+
+@dataclass(frozen=True)
+class Provenance:
+    """Where the evidence comes from: one commit (and its date, the case's issue date),
+    or the problems that leave the case without an issue date."""
+
+    commit: str | None = None
+    date: str | None = None  # the commit's committer date, ISO 8601
+    problems: tuple[str, ...] = ()
+
+    @property
+    def issue_date(self) -> str | None:
+        """YYYY-MM-DD: the date of the one clean commit all evidence comes from."""
+        return self.date[:10] if self.date is not None and self.commit is not None and not self.problems else None
+
+
+def provenance(records: Mapping[str, ev.Evidence]) -> Provenance:
+    """The commit all ``records`` come from, and every reason they do not come from one clean commit."""
+    if not records:
+        return Provenance(problems=("no evidence record: nothing to date the case by",))
+    by_commit: dict[str, list[str]] = {}
+    for rid, rec in sorted(records.items()):
+        by_commit.setdefault(rec.run.code.commit, []).append(rid)
+    problems: list[str] = []
+    if len(by_commit) > 1:
+        problems.append(f"the evidence comes from {len(by_commit)} commits: " + "; ".join(
+            f"{c[:12]} ({', '.join(ids)})" for c, ids in sorted(by_commit.items(), key=lambda x: x[1][0])))
+    unknown = by_commit.get("unknown", [])
+    if unknown:
+        problems.append(f"not run in a git checkout (commit unknown): {', '.join(unknown)}")
+    dirty = [rid for rid, rec in sorted(records.items()) if rec.run.code.dirty is True]
+    if dirty:
+        problems.append(f"run on a dirty tree (tracked files differed from the commit): {', '.join(dirty)}")
+    undetermined = [rid for rid, rec in sorted(records.items()) if rec.run.code.dirty is None]
+    if undetermined:
+        problems.append(f"whether the tree was clean is not recorded: {', '.join(undetermined)}")
+    commit = next(iter(by_commit)) if len(by_commit) == 1 and not unknown else None
+    dates = {rec.run.code.date for rec in records.values()}
+    date = next(iter(dates)) if commit is not None and len(dates) == 1 else None
+    if commit is not None and date is None:
+        undated = [rid for rid, rec in sorted(records.items()) if rec.run.code.date is None]
+        problems.append("the date of the commit is not recorded"
+                        + (f" (records made before cageverify recorded it): {', '.join(undated)}" if undated else ""))
+    return Provenance(commit, date, tuple(problems))
+
+
+def regenerate_command(case: Case, rid: str, record: ev.Evidence | None) -> str:
+    """The command that (re)makes a record: the catalogue's, else the record's own."""
+    spec = case.catalogue.get(rid)
+    if spec is not None and spec.produce:
+        return spec.produce
+    if record is not None and (record.recheck or record.run.command):
+        return shlex.join(record.recheck or record.run.command)
+    return ""
+
+
 @dataclass(frozen=True)
 class CheckResult:
     """The case weighed against the evidence."""
@@ -46,6 +117,8 @@ class CheckResult:
     digest: str
     failures: tuple[str, ...]
     strict: bool
+    provenance: Provenance = Provenance()
+    corrupt: Mapping[str, str] = field(default_factory=dict)  # record id -> why its file cannot be read
 
     @property
     def ok(self) -> bool:
@@ -65,6 +138,15 @@ class CheckResult:
     def evidence(self) -> Mapping[str, ev.Status]:
         """Each record's state (every catalogue id, and every record found)."""
         return self.assessment.evidence
+
+    def regenerate(self, rid: str) -> str:
+        """The command that (re)makes record ``rid`` (empty: none known)."""
+        return regenerate_command(self.assessment.case, rid, self.assessment.records.get(rid))
+
+    @property
+    def unsupported_records(self) -> list[ev.Status]:
+        """Every record (catalogued or found) that is not supported, by id."""
+        return [st for _, st in sorted(self.evidence.items()) if st.state is not ev.State.SUPPORTED]
 
 
 @dataclass(frozen=True)
@@ -97,28 +179,64 @@ def digest(case: Case, evidence_dir: str | Path) -> str:
     return hashlib.sha256(("\n".join(lines) + "\n").encode()).hexdigest()
 
 
-def _failures(a: Assessment, strict: bool) -> tuple[str, ...]:
-    out = []
+def _failures(a: Assessment, strict: bool, prov: Provenance, corrupt: Mapping[str, str]) -> tuple[str, ...]:
+    out = [f"{rid} corrupt: {why}; regenerate with: {regenerate_command(a.case, rid, None) or 'no command known'}"
+           for rid, why in sorted(corrupt.items())]
     for ns in a.unsupported():
         el = a.case.elements[ns.id]
         if strict or (el.type is ElementType.SOLUTION and ns.state in (NodeState.FAILED, NodeState.STALE)):
             out.append(f"{ns.id} {ns.state.value}: {ns.reason()}")
+    if strict:
+        out += [f"{rid} not reproducible: a wall-clock guard cut a verdict short"
+                for rid, rec in sorted(a.records.items()) if not rec.reproducible]
+        out += [f"provenance: {p}" for p in prov.problems]
     return tuple(out)
 
 
-def _assess(case_path: str | Path, evidence_dir: str | Path, root: str | Path,
-            ) -> tuple[Case, Assessment, str]:
+def load_records(evidence_dir: str | Path, case: Case | None = None,
+                 ) -> tuple[dict[str, ev.Evidence], dict[str, str]]:
+    """The records of a folder by id, and for each record file that cannot stand (not a
+    record, its id not its file name, or of another kind than ``case``'s catalogue
+    declares) why: the report names it instead of stopping. A folder that is not one
+    is an EvidenceError."""
+    d = Path(evidence_dir)
+    if not d.is_dir():
+        if d.exists():
+            raise ev.EvidenceError(d, None, "not a folder")
+        return {}, {}
+    records: dict[str, ev.Evidence] = {}
+    corrupt: dict[str, str] = {}
+    for p in sorted(d.glob("*.json")):
+        try:
+            rec = ev.load(p)
+        except ev.EvidenceError as e:
+            corrupt[p.stem] = e.line()
+            continue
+        if rec.id != p.stem:
+            corrupt[p.stem] = f"{p}: id: record id {rec.id!r} does not match its file name"
+            continue
+        problem = gsn.kind_problem(case, rec.id, rec) if case is not None else None
+        if problem is not None:
+            corrupt[p.stem] = f"{p}: kind: {problem}"
+            continue
+        records[rec.id] = rec
+    return records, corrupt
+
+
+def _assess(case_path: str | Path, evidence_dir: str | Path, root: str | Path, strict: bool,
+            ) -> tuple[CheckResult, dict[str, ev.Evidence]]:
     case = gsn.load(case_path)
-    records = ev.load_dir(evidence_dir)
-    a = gsn.assess(case, records, root, hasher=ev.Hasher())
-    return case, a, digest(case, evidence_dir)
+    records, corrupt = load_records(evidence_dir, case)
+    a = gsn.assess(case, records, root, hasher=ev.Hasher(), corrupt=corrupt)
+    prov = provenance(records)
+    return CheckResult(a, digest(case, evidence_dir), _failures(a, strict, prov, corrupt), strict, prov,
+                       corrupt), records
 
 
 def check(case_path: str | Path, evidence_dir: str | Path, root: str | Path, *,
           strict: bool = False) -> CheckResult:
     """Validate the case and weigh it against the evidence, without rendering."""
-    _, a, dg = _assess(case_path, evidence_dir, root)
-    return CheckResult(a, dg, _failures(a, strict), strict)
+    return _assess(case_path, evidence_dir, root, strict)[0]
 
 
 def figures(a: Assessment, root: str | Path) -> list[render.FigureRef]:
@@ -138,18 +256,46 @@ def figures(a: Assessment, root: str | Path) -> list[render.FigureRef]:
 
 def build(case_path: str | Path, evidence_dir: str | Path, out_pdf: str | Path, root: str | Path,
           *, strict: bool = False) -> BuildResult:
-    """Check the case and write the PDF to ``out_pdf`` (atomically)."""
+    """Check the case and write the PDF to ``out_pdf`` (atomically).
+
+    Bad input (the case file, the evidence folder) is an InputError; a PDF that cannot
+    be made from what was read is a :class:`ReportError`; nothing is written then."""
     root_p = Path(root)
-    _, a, dg = _assess(case_path, evidence_dir, root)
+    res, _ = _assess(case_path, evidence_dir, root, strict)
+    a, dg = res.assessment, res.digest
     d = Path(evidence_dir)
-    shas = {rid: ev.sha256_file(ev.record_path(d, rid)) for rid in a.records}
-    meta = render.Meta(case_rel=_rel(Path(case_path), root_p), evidence_rel=_rel(d, root_p), digest=dg,
-                       code=ev.code_version(root_p), manifest=render.manifest(a, dg, shas))
-    figs = figures(a, root_p)
-    data, pages = render.render(a, meta, figs)
+    try:
+        shas = {rid: ev.sha256_file(ev.record_path(d, rid)) for rid in a.records}
+        regen = {rid: res.regenerate(rid) for rid in a.evidence}
+        lists = _listed_counts(a, root_p)
+        meta = render.Meta(case_rel=_rel(Path(case_path), root_p), evidence_rel=_rel(d, root_p), digest=dg,
+                           provenance=res.provenance, manifest=render.manifest(a, dg, shas, res.provenance),
+                           regenerate=regen, listed=lists)
+        figs = figures(a, root_p)
+        data, pages = render.render(a, meta, figs)
+    except Exception as e:  # ReportLab's LayoutError, or a bug: one line, never a traceback
+        raise ReportError(f"the PDF could not be made: {type(e).__name__}: {_one_line(str(e))}") from e
     atomic_write_bytes(out_pdf, data)
     log.info("wrote %s: %d pages, digest %s", out_pdf, pages, dg)
-    return BuildResult(a, dg, _failures(a, strict), strict, Path(out_pdf), pages, len(figs))
+    return BuildResult(a, dg, res.failures, strict, res.provenance, res.corrupt, Path(out_pdf), pages, len(figs))
+
+
+def _listed_counts(a: Assessment, root: Path) -> dict[str, int]:
+    """How many files each readable digest list cited by a record names."""
+    out: dict[str, int] = {}
+    for rec in a.records.values():
+        for art in rec.artefacts:
+            if art.lists and art.path not in out:
+                try:
+                    out[art.path] = len(ev.read_digests(root / art.path))
+                except ev.EvidenceError:
+                    continue
+    return out
+
+
+def _one_line(text: str, limit: int = 300) -> str:
+    line = " ".join(text.split())
+    return line if len(line) <= limit else f"{line[:limit]}... ({len(line) - limit} more characters)"
 
 
 # ------------------------------------------------------------------ re-checking
@@ -161,8 +307,11 @@ class RecheckOutcome:
 
     It holds when the command exits with the code of the recorded verdict, every
     artefact it lists still has its recorded hash afterwards, and (if the command
-    rewrote the record) the verdict and each check's verdict are unchanged.
-    Differences in figures (timings, say) are ``notes``, not failures.
+    rewrote the record) the verdict, each check's verdict, every count (an integer
+    figure), the budgets and the reproducibility flag are unchanged. A record a
+    wall-clock guard cut short (``reproducible`` false) cannot be re-checked, and a
+    re-run cut short does not reproduce it. Differences in other figures (timings,
+    say) are ``notes``, not failures.
     """
 
     id: str
@@ -188,16 +337,23 @@ def recheck(evidence_dir: str | Path, root: str | Path, run: Runner = run_subpro
             ids: Sequence[str] | None = None) -> list[RecheckOutcome]:
     """Re-run the recheck command of every record (or of ``ids``), in id order."""
     d, root_p = Path(evidence_dir), Path(root)
-    records = ev.load_dir(d)
+    records, corrupt = load_records(d)
     if ids is not None:
-        unknown = [i for i in ids if i not in records]
+        unknown = [i for i in ids if i not in records and i not in corrupt]
         if unknown:
             raise InputError(d, None, f"no evidence record {unknown[0]}")
     out = []
-    for rid in sorted(records if ids is None else ids):
+    for rid in sorted({*records, *corrupt} if ids is None else ids):
+        if rid in corrupt:
+            out.append(RecheckOutcome(rid, False, None, (f"corrupt record: {corrupt[rid]}",)))
+            continue
         before = records[rid]
         if not before.recheck:
             out.append(RecheckOutcome(rid, False, None, ("the record has no recheck command",)))
+            continue
+        if not before.reproducible:
+            out.append(RecheckOutcome(rid, False, None, ("the record is not reproducible (a wall-clock guard cut a "
+                                                         "verdict short): there is nothing exact to compare",)))
             continue
         rc = run(before.recheck, root_p)
         reasons: list[str] = []
@@ -206,7 +362,15 @@ def recheck(evidence_dir: str | Path, root: str | Path, run: Runner = run_subpro
         if rc != expected:
             reasons.append(f"exit code {rc}, expected {expected} (verdict {before.verdict.value})")
         path = ev.record_path(d, rid)
-        after = ev.load(path) if path.is_file() else before
+        try:
+            after = ev.load(path) if path.is_file() else before
+        except ev.EvidenceError as e:
+            out.append(RecheckOutcome(rid, False, rc, (f"the re-run left a corrupt record: {e.line()}",)))
+            continue
+        if not after.reproducible:
+            reasons.append("the re-run was cut short by a wall-clock guard (not reproducible)")
+        if dict(after.budgets) != dict(before.budgets):
+            reasons.append(f"budgets {_compact(before.budgets)} -> {_compact(after.budgets)}: not the same run")
         if after.verdict is not before.verdict:
             reasons.append(f"verdict {before.verdict.value} -> {after.verdict.value}")
         for c in before.checks:
@@ -215,11 +379,25 @@ def recheck(evidence_dir: str | Path, root: str | Path, run: Runner = run_subpro
                 reasons.append(f"check {c.name} no longer reported")
             elif a.verdict is not c.verdict:
                 reasons.append(f"check {c.name}: {c.verdict.value} -> {a.verdict.value}")
+        for c in after.checks:
+            if before.check(c.name) is None:
+                reasons.append(f"check {c.name} is new")
         for k in sorted({*before.figures, *after.figures}):
-            if before.figures.get(k) != after.figures.get(k):
-                notes.append(f"figure {k}: {before.figures.get(k)!r} -> {after.figures.get(k)!r}")
+            old, new = before.figures.get(k), after.figures.get(k)
+            if old != new or type(old) is not type(new):
+                line = f"figure {k}: {old!r} -> {new!r}"
+                (reasons if _is_count(old) or _is_count(new) else notes).append(line)
         for ch in ev.status(before, root_p).changes:
             lead = "not reproduced" if ch.role == "artefact" else "input changed since the record"
             reasons.append(f"{lead}: {ch.describe()}")
         out.append(RecheckOutcome(rid, not reasons, rc, tuple(reasons), tuple(notes)))
     return out
+
+
+def _is_count(value: object) -> bool:
+    """An integer figure (a count of cells, steps, collisions...): reproduced exactly or not at all."""
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _compact(value: object) -> str:
+    return json.dumps(value, sort_keys=True, separators=(",", ":"))

@@ -15,7 +15,8 @@ Mounted by :mod:`cageverify.cli`::
 
 Exit codes: 0 all good, 1 failures (or a record that no longer holds, or a
 recorded command that failed), 2 bad input, 3 a recorded command that was
-inconclusive.
+inconclusive, or an internal error of cageverify (a PDF that could not be made:
+one line, never a traceback).
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ import subprocess
 import sys
 import time
 from collections import Counter
+from dataclasses import replace
 from pathlib import Path
 from typing import Annotated, Any, NoReturn
 
@@ -59,6 +61,23 @@ def _fail(e: InputError) -> NoReturn:
     raise typer.Exit(2)
 
 
+def _internal(e: BaseException) -> NoReturn:
+    """cageverify's own failure (exit 3): one line naming it, never a traceback."""
+    text = " ".join(str(e).split())
+    if len(text) > 400:
+        text = f"{text[:400]}... ({len(text) - 400} more characters)"
+    typer.echo(f"error: internal error of cageverify: {_printable(text or type(e).__name__)}", err=True)
+    raise typer.Exit(3)
+
+
+#: a record's reason on one line of `report check`: longer ones are cut (--json and the PDF have them in full)
+LINE_CHARS = 300
+
+
+def _clip(text: str, limit: int = LINE_CHARS) -> str:
+    return text if len(text) <= limit else f"{text[:limit]}... ({len(text) - limit} more characters)"
+
+
 def _root_dir(root: Path) -> Path:
     if not root.is_dir():
         _fail(InputError(root, "--root", "not a folder"))
@@ -69,33 +88,65 @@ def _summary(res: Any) -> dict[str, Any]:
     """What check and build print: the root claim, every record's state, the failures."""
     a = res.assessment
     root_id = a.case.root
+    prov = res.provenance
     return {"digest": res.digest, "root": root_id, "root_state": a.nodes[root_id].state.value,
             "root_supported": res.root_supported, "strict": res.strict,
+            "issue_date": prov.issue_date, "commit": prov.commit, "commit_date": prov.date,
+            "provenance_problems": list(prov.problems),
             "evidence": {rid: st.state.value for rid, st in sorted(res.evidence.items())},
+            "not_supported": [{"id": st.id, "state": st.state.value, "reason": st.reason(),
+                               "regenerate": res.regenerate(st.id)
+                               if st.state in (ev.State.MISSING, ev.State.STALE) else ""}
+                              for st in res.unsupported_records],
+            "notes": {rid: list(st.notes) for rid, st in sorted(res.evidence.items()) if st.notes},
             "failures": list(res.failures)}
 
 
 def _print_summary(doc: dict[str, Any]) -> None:
     counts = Counter(doc["evidence"].values())
     typer.echo(f"digest {doc['digest']}")
+    typer.echo(f"issue date: {doc['issue_date'] or 'none'}"
+               + (f" (commit {doc['commit'][:12]})" if doc["issue_date"] else ""))
+    for p in doc["provenance_problems"]:
+        typer.echo(f"  provenance: {_printable(_clip(p))}")
     typer.echo(f"root claim {doc['root']}: {doc['root_state']}")
     typer.echo("evidence: " + ", ".join(f"{n} {state}" for state, n in sorted(counts.items())))
+    for r in doc["not_supported"]:
+        typer.echo(f"  {r['id']} {r['state']}: {_printable(_clip(r['reason']))}")
+        if r["regenerate"]:
+            typer.echo(f"    regenerate with: {_printable(_clip(r['regenerate']))}")
+    for rid, notes in doc["notes"].items():
+        for n in notes:
+            typer.echo(f"  {rid} note: {_printable(_clip(n))}")
     typer.echo(f"failures: {len(doc['failures'])}" + (" (strict)" if doc["strict"] else ""))
     for f in doc["failures"]:
-        typer.echo(f"  {_printable(f)}")
+        typer.echo(f"  {_printable(_clip(f))}")
 
 
 @report_app.command("check")
 def check_cmd(case: CaseOpt = DEFAULT_CASE, evidence: EvidenceOpt = DEFAULT_EVIDENCE, root: RootOpt = Path("."),
-              strict: StrictOpt = False, json_out: JsonOpt = False) -> None:
+              strict: StrictOpt = False, json_out: JsonOpt = False,
+              ids: Annotated[list[str] | None, typer.Option("--id", help="Only these records decide the exit "
+                                                            "code: 1 unless each is supported (repeatable).")]
+              = None) -> None:
     """Validate the argument and weigh it against the evidence, without rendering."""
     from cageverify import report
 
+    root = _root_dir(root)
     try:
-        res = report.check(case, evidence, _root_dir(root), strict=strict)
+        res = report.check(case, evidence, root, strict=strict)
+        if ids:
+            unknown = [i for i in ids if i not in res.evidence]
+            if unknown:
+                raise InputError(evidence, "--id", f"no evidence record {unknown[0]} (neither in the case's "
+                                 "catalogue nor in the folder)")
+            res = replace(res, failures=tuple(f"{i} {res.evidence[i].state.value}: {res.evidence[i].reason()}"
+                                              for i in ids if res.evidence[i].state is not ev.State.SUPPORTED))
+        doc = _summary(res)
     except InputError as e:
         _fail(e)
-    doc = _summary(res)
+    except Exception as e:  # a bug of cageverify: exit 3, one line
+        _internal(e)
     if json_out:
         typer.echo(json.dumps(doc, indent=2))
     else:
@@ -112,13 +163,16 @@ def build_cmd(case: CaseOpt = DEFAULT_CASE, evidence: EvidenceOpt = DEFAULT_EVID
 
     if output.suffix.lower() != ".pdf":
         _fail(InputError(output, "--output", "must end in .pdf"))
+    root = _root_dir(root)
     try:
-        res = report.build(case, evidence, output, _root_dir(root), strict=strict)
+        res = report.build(case, evidence, output, root, strict=strict)
+        doc = {"pdf": str(res.path), "pages": res.pages, "figures": res.figures, **_summary(res)}
     except InputError as e:
         _fail(e)
     except OSError as e:
         _fail(InputError(output, "--output", f"cannot write: {e.strerror or e}"))
-    doc = {"pdf": str(res.path), "pages": res.pages, "figures": res.figures, **_summary(res)}
+    except Exception as e:  # ReportError (ReportLab could not lay it out) or a bug: exit 3, one line
+        _internal(e)
     if json_out:
         typer.echo(json.dumps(doc, indent=2))
     else:
@@ -135,10 +189,13 @@ def recheck_cmd(evidence: EvidenceOpt = DEFAULT_EVIDENCE, root: RootOpt = Path("
     """Re-run every record's recheck command; say which records no longer hold."""
     from cageverify import report
 
+    root = _root_dir(root)
     try:
-        outcomes = report.recheck(evidence, _root_dir(root), ids=ids or None)
+        outcomes = report.recheck(evidence, root, ids=ids or None)
     except InputError as e:
         _fail(e)
+    except Exception as e:  # a bug of cageverify: exit 3, one line
+        _internal(e)
     if json_out:
         typer.echo(json.dumps([{"id": o.id, "holds": o.holds, "returncode": o.returncode,
                                 "reasons": list(o.reasons), "notes": list(o.notes)} for o in outcomes], indent=2))

@@ -581,21 +581,36 @@ def _cite(c: Citation, st: ev.Status, record: ev.Evidence | None) -> CitationSta
                           + (f": {detail}" if detail else ""))
 
 
+def kind_problem(case: Case, rid: str, record: ev.Evidence) -> str | None:
+    """Why a record cannot stand for the catalogue entry of its id (None: it can)."""
+    spec = case.catalogue.get(rid)
+    if spec is not None and record.kind is not spec.kind:
+        return f"record is of kind {record.kind.value} but the case {case.path} expects {spec.kind.value}"
+    return None
+
+
 def assess(case: Case, records: Mapping[str, ev.Evidence], root: str | Path, *,
-           hasher: ev.Hasher | None = None) -> Assessment:
-    """Weigh the argument against the records (by id) and the files now under ``root``."""
+           hasher: ev.Hasher | None = None, corrupt: Mapping[str, str] | None = None) -> Assessment:
+    """Weigh the argument against the records (by id) and the files now under ``root``.
+
+    ``corrupt`` maps the id of a record file that could not be read to why; such a
+    record counts as missing, its reason naming the problem. A record of another kind
+    than the catalogue declares for its id is an EvidenceError (:func:`kind_problem`)."""
     h = hasher or ev.Hasher()
     for rid, rec in records.items():
-        spec = case.catalogue.get(rid)
-        if spec is not None and rec.kind is not spec.kind:
-            raise ev.EvidenceError(rid, "kind", f"record is of kind {rec.kind.value} but the case "
-                                   f"{case.path} expects {spec.kind.value}")
+        problem = kind_problem(case, rid, rec)
+        if problem is not None:
+            raise ev.EvidenceError(rid, "kind", problem)
+    broken = dict(corrupt or {})
     statuses: dict[str, ev.Status] = {}
-    for rid in [*case.catalogue, *sorted(records)]:
+    for rid in [*case.catalogue, *sorted({*records, *broken})]:
         if rid in statuses:
             continue
-        statuses[rid] = (ev.status(records[rid], root, hasher=h) if rid in records
-                         else ev.missing(rid))
+        if rid in broken:
+            statuses[rid] = ev.missing(rid, f"corrupt record: {broken[rid]}")
+        else:
+            statuses[rid] = (ev.status(records[rid], root, hasher=h) if rid in records
+                             else ev.missing(rid))
     nodes: dict[str, NodeStatus] = {}
 
     def visit(eid: str) -> NodeStatus:

@@ -14,9 +14,9 @@ import io
 import json
 import shlex
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from reportlab.lib import colors
 from reportlab.lib.pagesizes import A4, landscape
@@ -42,11 +42,23 @@ from reportlab.platypus import (
 from cageverify import __version__
 from cageverify import evidence as ev
 from cageverify.report import diagrams as dg
-from cageverify.report.gsn import CONTEXTUAL_TYPES, Assessment, ElementType, NodeState, worst
+from cageverify.report.gsn import (
+    CONTEXTUAL_TYPES,
+    Assessment,
+    ElementType,
+    NodeState,
+    NodeStatus,
+    worst,
+)
 from cageverify.report.text import latin, para
+
+if TYPE_CHECKING:
+    from cageverify.report.builder import Provenance
 
 MARGIN = 46.0  # [pt]
 MANIFEST_NAME = "evidence-manifest.json"
+#: evidence text longer than this is cut in a table cell, in full in the annex
+CELL_CHARS = 300
 
 _STATE_COLOUR = {s.value: dg.STROKE[s].hexval()[2:] for s in NodeState}
 
@@ -69,8 +81,35 @@ class Meta:
     case_rel: str
     evidence_rel: str
     digest: str
-    code: ev.CodeVersion
+    provenance: Provenance
     manifest: bytes
+    regenerate: Mapping[str, str] = field(default_factory=dict)  # record id -> the command that (re)makes it
+    listed: Mapping[str, int] = field(default_factory=dict)  # digest list -> how many files it names
+
+
+class Annex:
+    """Evidence text too long for a table cell: the cell shows its start and points here;
+    the annex at the end of the document gives it in full (identical texts share a note)."""
+
+    def __init__(self, limit: int = CELL_CHARS) -> None:
+        self.limit = limit
+        self.notes: list[tuple[str, str]] = []  # (where it was cut, the full text)
+        self._number: dict[str, int] = {}
+
+    def clip(self, text: str, where: str) -> str:
+        """``text`` as paragraph markup, cut after ``limit`` characters with a pointer to its note."""
+        if len(text) <= self.limit:
+            return para(text)
+        n = self._number.get(text)
+        if n is None:
+            self.notes.append((where, text))
+            n = self._number[text] = len(self.notes)
+        cut = text[:self.limit].rsplit(" ", 1)[0] if " " in text[:self.limit] else text[:self.limit]
+        return (f"{para(cut)} ... <i>[{len(text) - len(cut)} more characters: "
+                f"annex note A{n}]</i>")
+
+    def cell(self, text: str, where: str, style: str = "cell") -> Paragraph:
+        return Paragraph(self.clip(text, where), S[style])
 
 
 def _styles() -> dict[str, ParagraphStyle]:
@@ -182,9 +221,11 @@ class _Doc(BaseDocTemplate):
                                       level=0 if flowable.style.name == "h1" else 1, closed=True)
 
 
-def manifest(assessment: Assessment, digest: str, record_sha: Mapping[str, str]) -> bytes:
-    """The evidence manifest embedded in the PDF: every record, its file's SHA-256, its state."""
-    doc = {
+def manifest(assessment: Assessment, digest: str, record_sha: Mapping[str, str],
+             provenance: Provenance | None = None) -> bytes:
+    """The evidence manifest embedded in the PDF: every record, its file's SHA-256, its state;
+    the commit the evidence comes from and the issue date."""
+    doc: dict[str, Any] = {
         "schema": 1,
         "case": {"path": assessment.case.path.name, "sha256": assessment.case.sha256},
         "digest": digest,
@@ -194,6 +235,9 @@ def manifest(assessment: Assessment, digest: str, record_sha: Mapping[str, str])
                      for rid, st in sorted(assessment.evidence.items())],
         "elements": {eid: ns.state.value for eid, ns in sorted(assessment.nodes.items())},
     }
+    if provenance is not None:
+        doc["provenance"] = {"commit": provenance.commit, "commit_date": provenance.date,
+                             "issue_date": provenance.issue_date, "problems": list(provenance.problems)}
     return (json.dumps(doc, sort_keys=True, indent=2) + "\n").encode()
 
 
@@ -222,6 +266,7 @@ def _summary(a: Assessment, meta: Meta) -> list[Flowable]:
         out.append(Paragraph(para(c.system), S["body"]))
     verdict = ("is <b>SUPPORTED</b> by the current evidence" if root.supported else
                f"is <b>NOT SUPPORTED</b> by the current evidence (state {_state(root.state.value)})")
+    out.append(Paragraph(f"Issue date: <b>{para(_issue(meta.provenance))}</b>.", S["body"]))
     out.append(Paragraph(f"Root claim <b>{para(c.root)}</b>: {para(c.elements[c.root].text)} "
                          f"&mdash; {verdict}.", S["body"]))
     arg = [e for e in c.order() if c.elements[e].type not in CONTEXTUAL_TYPES]
@@ -242,10 +287,21 @@ def _summary(a: Assessment, meta: Meta) -> list[Flowable]:
     return out
 
 
-def _identification(story: list[Flowable], a: Assessment, meta: Meta) -> None:
+def _issue(prov: Provenance) -> str:
+    if prov.issue_date is not None and prov.commit is not None:
+        return f"{prov.issue_date} (the date of commit {prov.commit[:12]}, from which all the evidence comes)"
+    return "none: the evidence does not come from one clean commit (section 1)"
+
+
+def _identification(story: list[Flowable], a: Assessment, meta: Meta, annex: Annex) -> None:
     _h1(story, "1 Identification")
+    prov = meta.provenance
     rows: list[list[Any]] = [
         ["item", "value"],
+        ["issue date", _cell(prov.issue_date or "none")],
+        ["evidence from commit", _cell(f"{prov.commit} of {prov.date}" if prov.commit and prov.date
+                                       else (prov.commit or "no single commit"), "mono")],
+        *[["provenance problem", annex.cell(x, "provenance")] for x in prov.problems],
         ["safety-case file", _cell(meta.case_rel)],
         ["case file SHA-256", _cell(a.case.sha256, "mono")],
         ["case digest (SHA-256 over the case file and every evidence record)", _cell(meta.digest, "mono")],
@@ -351,7 +407,7 @@ def _diagrams(story: list[Flowable], a: Assessment) -> None:
     story.append(PageBreak())
 
 
-def _argument_table(story: list[Flowable], a: Assessment) -> None:
+def _argument_table(story: list[Flowable], a: Assessment, annex: Annex) -> None:
     c = a.case
     _h1(story, "6 The argument: table")
     rows: list[list[Any]] = [["id", "type", "statement", "state", "support / reason"]]
@@ -366,20 +422,39 @@ def _argument_table(story: list[Flowable], a: Assessment) -> None:
         support = ("supported by " + ", ".join(links)) if links else ""
         if e.in_context_of:
             support += ("; " if support else "") + "in context of " + ", ".join(e.in_context_of)
-        reason = "" if ns is None or ns.supported else para(ns.reason())
+        reason = "" if ns is None or ns.supported else _node_reason(a, ns, annex)
         if ns is not None and ns.causes and e.type is not ElementType.SOLUTION and not e.undeveloped:
-            reason += "<br/>because of: " + para(", ".join(ns.causes))
+            reason += "<br/>because of: " + annex.clip(", ".join(ns.causes), f"the argument, {eid}")
         state = _state(ns.state.value) if ns is not None else "-"
         rows.append([_cell(eid), e.type.value, e.text, _mcell(state),
                      _mcell("<br/>".join(x for x in (para(support), reason) if x))])
     story.append(_table(rows, [38, 42, 182, 66, 175]))
 
 
+def _node_reason(a: Assessment, ns: NodeStatus, annex: Annex) -> str:
+    """Why an element is not supported, as markup; a solution's reason quotes each cited record's,
+    so that a long one has a single note in the annex wherever it is shown."""
+    where = f"the argument, {ns.id}"
+    if not ns.citations:
+        return annex.clip(ns.reason(), where)
+    parts = []
+    for cs in ns.citations:
+        if not cs.reason:
+            continue
+        st = a.evidence.get(cs.citation.evidence)
+        head = f"{cs.citation} {cs.state.value}: "
+        if st is not None and cs.reason == head + st.reason():
+            parts.append(para(head) + annex.clip(st.reason(), f"record {st.id}"))
+        else:
+            parts.append(annex.clip(cs.reason, where))
+    return "; ".join(parts)
+
+
 def _kv(rows: Sequence[tuple[str, Any]]) -> Table:
     return _table([[k, v] for k, v in rows], [95, 408], header=False)
 
 
-def _evidence(story: list[Flowable], a: Assessment, meta: Meta) -> None:
+def _evidence(story: list[Flowable], a: Assessment, meta: Meta, annex: Annex) -> None:
     c = a.case
     _h1(story, "7 Evidence and provenance")
     _p(story, f"Records are read from <b>{para(meta.evidence_rel)}</b>, one JSON file per run. For each: "
@@ -391,25 +466,36 @@ def _evidence(story: list[Flowable], a: Assessment, meta: Meta) -> None:
         rec = a.records.get(rid)
         block: list[Flowable] = []
         title = rec.title if rec is not None and rec.title else (spec.text if spec else "")
-        block.append(Paragraph(f"{para(rid)} &mdash; {para(title)}", S["h2"]))
-        state = _state(st.state.value) + (f": {para(st.reason())}" if st.reasons else "")
+        block.append(Paragraph(f"{para(rid)} &mdash; {annex.clip(title, f'record {rid}, title')}", S["h2"]))
+        where = f"record {rid}"
+        state = _state(st.state.value) + (f": {annex.clip(st.reason(), where)}" if st.reasons else "")
+        regen = meta.regenerate.get(rid, "")
         if rec is None:
             rows: list[tuple[str, Any]] = [("state", _mcell(state))]
             if spec is not None:
                 rows += [("kind", spec.kind.value), ("what it will show", spec.text)]
-                if spec.produce:
-                    rows.append(("produce with", _cell(spec.produce, "mono")))
+            if regen:
+                rows.append(("produce with", annex.cell(regen, where, "mono")))
             block.append(_kv(rows))
             story.append(KeepTogether(block))
             continue
         rows = [("state", _mcell(state)), ("kind", rec.kind.value), ("verdict", rec.verdict.value),
-                ("command", _cell(_argv(rec.run.command), "mono")),
-                ("recheck", _cell(_argv(rec.recheck), "mono")),
-                ("versions", _cell(f"cageverify {rec.run.cageverify}, Python {rec.run.python}; "
-                                   + ", ".join(f"{k} {v}" for k, v in sorted(rec.run.packages.items())))),
+                ("command", annex.cell(_argv(rec.run.command), where, "mono")),
+                ("recheck", annex.cell(_argv(rec.recheck), where, "mono")),
+                ("versions", annex.cell(f"cageverify {rec.run.cageverify}, Python {rec.run.python}; "
+                                        + ", ".join(f"{k} {v}" for k, v in sorted(rec.run.packages.items())),
+                                        where)),
                 ("code version", _cell(rec.run.code.describe(), "mono"))]
+        if rec.budgets:
+            rows.append(("budgets", annex.cell(json.dumps(rec.budgets, sort_keys=True, separators=(", ", ": ")),
+                                               where, "mono")))
+        if not rec.reproducible:
+            rows.append(("reproducible", _mcell(_state("inconclusive", "NO") + ": a wall-clock guard cut a "
+                                                "verdict short, so a re-run need not give the same result")))
         if rec.created:
-            rows.append(("created", rec.created))
+            rows.append(("created", annex.cell(rec.created, where)))
+        if st.state in (ev.State.MISSING, ev.State.STALE) and regen:
+            rows.append(("regenerate with", annex.cell(regen, where, "mono")))
         if spec is None:
             rows.append(("note", "not declared in the case's catalogue: cited by no claim"))
         block.append(_kv(rows))
@@ -419,26 +505,40 @@ def _evidence(story: list[Flowable], a: Assessment, meta: Meta) -> None:
             frows: list[list[Any]] = [["artefact / about", "SHA-256 (recorded)", "now"]]
             for art in rec.artefacts:
                 ch = changed.get(("artefact", art.path))
-                frows.append([_cell(art.path), _cell(art.sha256, "mono"), _now(ch)])
+                label = art.path
+                if art.lists:
+                    n = meta.listed.get(art.path)
+                    label += (f" (digest list of {n} files not kept in the repository; each one present is "
+                              "checked against its digest)" if n is not None else " (digest list)")
+                frows.append([annex.cell(label, where), _cell(art.sha256, "mono"), _now(ch)])
             for role, fp in sorted(rec.about.items()):
                 ch = changed.get((role, fp.path))
-                frows.append([_cell(f"{role}: {fp.path}"), _cell(fp.sha256, "mono"), _now(ch)])
+                frows.append([annex.cell(f"{role}: {fp.path}", where), _cell(fp.sha256, "mono"), _now(ch)])
+            listed = [ch for ch in st.changes if ch.role == "listed"]
+            for ch in listed[:20]:
+                frows.append([annex.cell(f"{ch.path} (listed in {ch.listed_in})", where), _cell(ch.recorded, "mono"),
+                              _now(ch)])
+            if len(listed) > 20:
+                frows.append([_cell(f"... and {len(listed) - 20} more listed files changed"), "", ""])
             story.append(_table(frows, [170, 253, 80]))
         if rec.checks:
             crows: list[list[Any]] = [["check", "verdict", "detail"]]
-            crows += [[x.name, x.verdict.value, x.detail] for x in rec.checks]
+            crows += [[annex.cell(x.name, where), x.verdict.value, annex.cell(x.detail, f"{where}, check {x.name}")]
+                      for x in rec.checks]
             story.append(Spacer(1, 3))
             story.append(_table(crows, [140, 55, 308]))
         if rec.figures:
             grows: list[list[Any]] = [["figure", "value"]]
-            grows += [[k, _fmt(v)] for k, v in rec.figures.items()]
+            grows += [[annex.cell(k, where), annex.cell(_fmt(v), f"{where}, figure {k}")]
+                      for k, v in rec.figures.items()]
             story.append(Spacer(1, 3))
             story.append(_table(grows, [200, 303]))
         for t in rec.tables:
             story.append(Spacer(1, 3))
-            story.append(Paragraph(para(t.title), S["caption"]))
+            story.append(Paragraph(annex.clip(t.title, where), S["caption"]))
             n = max(1, len(t.columns))
-            story.append(_table([list(t.columns), *[[_fmt(v) for v in r] for r in t.rows]],
+            story.append(_table([[annex.cell(c, where) for c in t.columns],
+                                 *[[annex.cell(_fmt(v), f"{where}, table {t.title}") for v in r] for r in t.rows]],
                                 [503 / n] * n))
 
 
@@ -490,7 +590,7 @@ def _cite_state(a: Assessment, cite: str) -> str:
     return "missing"
 
 
-def _currency(story: list[Flowable], a: Assessment) -> None:
+def _currency(story: list[Flowable], a: Assessment, meta: Meta, annex: Annex) -> None:
     _h1(story, "9 Evidence currency")
     _p(story, "The standing of every record when this document was built: hashes recomputed, "
               "artefacts and the files each record is about looked up.")
@@ -499,7 +599,11 @@ def _currency(story: list[Flowable], a: Assessment) -> None:
         rec = a.records.get(rid)
         spec = a.case.catalogue.get(rid)
         kind = rec.kind.value if rec else (spec.kind.value if spec else "")
-        rows.append([_cell(rid), kind, _mcell(_state(st.state.value)), st.reason()])
+        reason = annex.clip(st.reason(), f"record {rid}")
+        regen = meta.regenerate.get(rid, "")
+        if st.state in (ev.State.MISSING, ev.State.STALE) and regen:
+            reason += "<br/>regenerate with: " + annex.clip(regen, f"record {rid}")
+        rows.append([_cell(rid), kind, _mcell(_state(st.state.value)), _mcell(reason)])
     story.append(_table(rows, [120, 78, 66, 239]))
 
 
@@ -525,7 +629,7 @@ def _figures(story: list[Flowable], figs: Sequence[FigureRef]) -> None:
                                    Paragraph(para(cap), S["caption"]), Spacer(1, 6)]))
 
 
-def _residual(story: list[Flowable], a: Assessment) -> None:
+def _residual(story: list[Flowable], a: Assessment, annex: Annex) -> None:
     c = a.case
     _h1(story, "11 Residual risks and undeveloped items")
     if c.risks:
@@ -554,8 +658,32 @@ def _residual(story: list[Flowable], a: Assessment) -> None:
         _p(story, "None: every goal, strategy and solution is supported.")
         return
     rows = [["id", "state", "reason"]]
-    rows += [[ns.id, _mcell(_state(ns.state.value)), ns.reason()] for ns in bad]
+    rows += [[ns.id, _mcell(_state(ns.state.value)), _mcell(_node_reason(a, ns, annex))] for ns in bad]
     story.append(_table(rows, [50, 73, 380]))
+
+
+def _annex(story: list[Flowable], annex: Annex) -> None:
+    if not annex.notes:
+        return
+    _h1(story, "12 Annex: full texts")
+    _p(story, f"Evidence text longer than {annex.limit} characters is cut in the tables above; "
+              "here it is in full.")
+    for n, (where, text) in enumerate(annex.notes, 1):
+        story.append(Paragraph(f"<b>A{n}</b> ({para(where)})", S["h2"]))
+        # one paragraph per '; '-separated part, so that no single paragraph is taller than a page
+        for part in _parts(text):
+            story.append(Paragraph(para(part), S["body"]))
+
+
+def _parts(text: str, size: int = 2000) -> list[str]:
+    """``text`` in pieces of at most about ``size`` characters, cut after a '; ' where there is one."""
+    out: list[str] = []
+    while len(text) > size:
+        cut = text.rfind("; ", 0, size)
+        cut = cut + 2 if cut > 0 else size
+        out.append(text[:cut])
+        text = text[cut:]
+    return [*out, text] if text else out
 
 
 def _argv(argv: Sequence[str], keep: int = 10) -> str:
@@ -572,17 +700,19 @@ def render(a: Assessment, meta: Meta, figs: Sequence[FigureRef]) -> tuple[bytes,
     doc = _Doc(buf, a.case.title, f"safety case digest {meta.digest}")
     story: list[Flowable] = [_Attach(MANIFEST_NAME, meta.manifest,
                                      "cageverify evidence manifest: records, SHA-256s, states")]
+    annex = Annex()
     story += _summary(a, meta)
-    _identification(story, a, meta)
+    _identification(story, a, meta, annex)
     _domain(story, a)
     _hazards(story, a)
     _requirements(story, a)
     _diagrams(story, a)
-    _argument_table(story, a)
-    _evidence(story, a, meta)
+    _argument_table(story, a, annex)
+    _evidence(story, a, meta, annex)
     _traceability(story, a)
-    _currency(story, a)
+    _currency(story, a, meta, annex)
     _figures(story, figs)
-    _residual(story, a)
+    _residual(story, a, annex)
+    _annex(story, annex)
     doc.build(story)
     return buf.getvalue(), doc.page
