@@ -74,6 +74,15 @@ def _main(verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Log pro
                         format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
 
 
+#: z3's work budget decides verdicts (cageverify.prover.engine); --timeout is only the outer guard
+RlimitOpt = Annotated[int, typer.Option("--rlimit", metavar="N", min=1, help="z3's work budget per query, in "
+                                        "resource units: an unknown it gives is the same on any machine.")]
+GuardOpt = Annotated[float, typer.Option("--timeout", metavar="S", min=0.1, help="Outer wall-clock guard per "
+                                         "query, in seconds; an answer it cuts short is unknown and marked "
+                                         "not reproducible.")]
+_RLIMIT, _GUARD_S = 32_000_000, 600.0  # = prover.engine.DEFAULT_RLIMIT, DEFAULT_GUARD_S (z3 loads lazily)
+
+
 @app.command()
 def prove(
     spec: SpecArg = None,
@@ -84,7 +93,8 @@ def prove(
                                               help="Re-decide every query with cvc5; fail on disagreement.")] = False,
     ledger: Annotated[Path | None, typer.Option(help="Also write the verdict ledger and SMT-LIB files to DIR "
                                                 "(as in proofs/<spec>/).", metavar="DIR")] = None,
-    timeout: Annotated[float, typer.Option(help="Per-query solver time limit [s].", min=0.1)] = 30.0,
+    rlimit: RlimitOpt = _RLIMIT,
+    timeout: GuardOpt = _GUARD_S,
     evidence: EvidenceOpt = None,
 ) -> None:
     """Prove or refute the obligations of a cage spec (range, monotone, continuity, arbitration...)."""
@@ -98,7 +108,7 @@ def prove(
     _writable_dir(smtlib, "--smtlib")
     _writable_dir(ledger, "--ledger")
     _writable_dir(evidence, "--evidence")
-    report = prover.prove(cages, timeout_s=timeout, smtlib_dir=smtlib, cross_check_cvc5=cross_check)
+    report = prover.prove(cages, rlimit=rlimit, guard_s=timeout, smtlib_dir=smtlib, cross_check_cvc5=cross_check)
     if ledger is not None:
         prover.write_ledger(prover.strip_cross_check(report), cages, ledger)
     if evidence:
@@ -388,7 +398,10 @@ def results(
 def check_ledger(
     directory: Annotated[Path, typer.Argument(help="A ledger folder, e.g. proofs/kuutti2021.")],
     json_out: Annotated[bool, typer.Option("--json", help="Print the checks as JSON.")] = False,
-    timeout: Annotated[float, typer.Option(help="Per-query solver time limit [s].", min=0.1)] = 30.0,
+    rlimit: RlimitOpt = _RLIMIT,
+    cvc5_rlimit: Annotated[int, typer.Option("--cvc5-rlimit", metavar="N", min=1, help="cvc5's work budget "
+                                             "per file, in cvc5's resource units.")] = 1_000_000,
+    timeout: GuardOpt = _GUARD_S,
     evidence: EvidenceOpt = None,
 ) -> None:
     """Re-decide a committed ledger's SMT-LIB files with z3 and cvc5, from the files' text."""
@@ -396,7 +409,7 @@ def check_ledger(
 
     _writable_dir(evidence, "--evidence")
     try:
-        checks = prover.check_ledger(directory, timeout_s=timeout)
+        checks = prover.check_ledger(directory, rlimit=rlimit, cvc5_rlimit=cvc5_rlimit, guard_s=timeout)
     except InputError as e:
         _fail(e)
     if evidence:
@@ -406,7 +419,10 @@ def check_ledger(
     if json_out:
         print(json.dumps([{"id": c.id, "verdict": c.verdict, "ok": c.ok,
                            "answers": {k: list(v) if isinstance(v, tuple) else v for k, v in c.answers.items()},
-                           "problems": list(c.problems)} for c in checks], indent=2))
+                           "problems": list(c.problems),
+                           "budget": {"rlimit": rlimit, "cvc5_rlimit": cvc5_rlimit},
+                           "rlimit_count": c.rlimit_count, "reproducible": c.reproducible}
+                          for c in checks], indent=2))
     else:
         table = Table(title=f"ledger {directory}", title_justify="left")
         for col in ("obligation", "verdict", "z3", "cvc5", "check"):
@@ -759,7 +775,8 @@ def rss(
                                               "TH = inf: see the README).", min=0)] = 0.0,
     v_max: Annotated[float, typer.Option(help="Highest host and lead speed of the domain [m/s].", min=0)] = 40.0,
     json_out: Annotated[bool, typer.Option("--json", help="Print the checks as JSON.")] = False,
-    timeout: Annotated[float, typer.Option(help="Per-query solver time limit [s].", min=0.1)] = 30.0,
+    rlimit: RlimitOpt = _RLIMIT,
+    timeout: GuardOpt = _GUARD_S,
     evidence: EvidenceOpt = None,
 ) -> None:
     """Prove or refute: wherever the cage leaves the policy alone, the gap is at least RSS's safe distance."""
@@ -773,7 +790,7 @@ def rss(
         mus = [m.strip() for m in friction.split(",") if m.strip()]
         domain = rssmod.SpeedDomain(v_host_min_mps=Fraction(str(v_host_min)), v_host_max_mps=Fraction(str(v_max)),
                                     v_lead_max_mps=Fraction(str(v_max)))
-        sweep = rssmod.cage_vs_rss_sweep(cages, mus, domain=domain, timeout_s=timeout)
+        sweep = rssmod.cage_vs_rss_sweep(cages, mus, domain=domain, rlimit=rlimit, guard_s=timeout)
     except InputError as e:
         _fail(e)
     except ValueError as e:
@@ -798,6 +815,8 @@ def repair(
     knot_step: Annotated[str, typer.Option(help="Knot spacing of the repaired cages [s] (a ramp is at least "
                                            "this wide).")] = "1/20",
     json_out: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
+    rlimit: RlimitOpt = _RLIMIT,
+    timeout: GuardOpt = _GUARD_S,
     evidence: EvidenceOpt = None,
 ) -> None:
     """The least intrusive continuous, monotone cage that never brakes less (cvxpy), proved in full."""
@@ -811,7 +830,7 @@ def repair(
     try:
         cages = specmod.resolve(spec)
         req = repmod.RssRequirement(RssParams()) if with_rss else None
-        res = repmod.repair(cages, rss=req, knot_step=knot_step, out=output)
+        res = repmod.repair(cages, rss=req, knot_step=knot_step, out=output, rlimit=rlimit, guard_s=timeout)
     except InputError as e:
         _fail(e)
     except repmod.SolverError as e:

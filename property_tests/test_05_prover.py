@@ -409,7 +409,7 @@ def test_prover_agrees_with_oracle_and_sampling(text: str) -> None:
     """Soundness of every obligation of a random spec: PROVED holds under
     sampling and the oracle; a counterexample (REFUTED, or ERROR) replays here."""
     cages = load(text)
-    for r in prover.prove(cages, timeout_s=20.0).results:
+    for r in prover.prove(cages).results:
         check_result(cages, r)
 
 
@@ -421,8 +421,8 @@ def test_prover_agrees_with_oracle_and_sampling(text: str) -> None:
 @examples(0.2, minimum=10)
 def test_prover_never_reports_an_internal_error(text: str) -> None:
     """The engine's contract: ERROR means cageverify contradicted itself, so a
-    valid spec never gets one. (Which model z3 returns depends on the solver's
-    history in the process, so this can pass or fail for one spec; the replay
-    test below pins the underlying defect deterministically.)"""
-    for r in prover.prove(load(text), timeout_s=20.0).results:
+    valid spec never gets one. (Each obligation is decided in its own z3 context
+    with fixed seeds, so the model z3 returns no longer depends on what ran before
+    in the process; the replay test below pins the underlying defect anyway.)"""
+    for r in prover.prove(load(text)).results:
         assert r.verdict is not Verdict.ERROR, f"{r.id}: {r.reason}; counterexample {r.counterexample}"

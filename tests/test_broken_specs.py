@@ -58,7 +58,7 @@ def proved(rel: str) -> tuple[CageSpec, ProofReport]:
     if rel not in _REPORTS:
         path = BUNDLED_SPEC if rel == "bundled" else SPECS_DIR / rel
         spec = specmod.load(path)
-        _REPORTS[rel] = (spec, prover.prove(spec, timeout_s=30.0))
+        _REPORTS[rel] = (spec, prover.prove(spec))
     return _REPORTS[rel]
 
 

@@ -12,7 +12,7 @@ from typing import Any
 import pytest
 
 from cageverify import spec as specmod
-from cageverify.prover.engine import cross_check
+from cageverify.prover.engine import DEFAULT_RLIMIT, cross_check
 from cageverify.prover.obligations import catalogue
 from tests.conftest import BROKEN_DIR, BUNDLED_SPEC, CLEAN_SPEC, run_cli, write_spec
 
@@ -69,11 +69,12 @@ def test_prove_clean_exits_0() -> None:
 
 def test_json_schema(bundled_json: tuple[int, dict[str, Any]]) -> None:
     """--json: spec {name, sha256}, one result per obligation in catalogue order,
-    each with id, description, verdict, counterexample, reason, seconds; a summary
-    that adds up."""
+    each with id, description, verdict, counterexample, reason, seconds, the work
+    budget, the work used and whether it is reproducible; a summary that adds up."""
     code, doc = bundled_json
     assert code == 1
-    assert set(doc) == {"spec", "results", "summary"}
+    assert set(doc) == {"spec", "budget", "results", "summary"}
+    assert doc["budget"] == {"rlimit": DEFAULT_RLIMIT}
     assert doc["spec"] == {"name": "kuutti2021",
                            "sha256": hashlib.sha256(BUNDLED_SPEC.read_bytes()).hexdigest()}
     assert [r["id"] for r in doc["results"]] == BUNDLED_IDS
@@ -84,10 +85,13 @@ def test_json_schema(bundled_json: tuple[int, dict[str, Any]]) -> None:
         assert isinstance(r["description"], str) and r["description"]
         assert (r["counterexample"] is None) == (r["verdict"] == "proved")
         assert "cross_check" not in r
+        assert r["budget"] == doc["budget"] and r["reproducible"] is True
+        assert isinstance(r["rlimit_count"], int) and 0 < r["rlimit_count"] <= DEFAULT_RLIMIT
     s = doc["summary"]
     assert s["total"] == len(doc["results"]) == 15
     assert (s["proved"], s["refuted"], s["unknown"], s["error"]) == (14, 1, 0, 0)
     assert s["seconds"] >= 0
+    assert s["reproducible"] is True and s["rlimit_count"] == sum(r["rlimit_count"] for r in doc["results"])
 
 
 def test_json_counterexample_is_exact_text(bundled_json: tuple[int, dict[str, Any]]) -> None:

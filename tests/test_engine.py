@@ -257,12 +257,14 @@ def test_format_value(value: Fraction | bool | None, text: str) -> None:
 
 
 def test_result_to_json() -> None:
-    """The JSON form of a result: exact strings, seconds optional."""
+    """The JSON form of a result: exact strings, the work budget and what it used,
+    whether it is reproducible; seconds optional."""
     r = Result("TH.continuity", "d", Verdict.REFUTED, {"TH.metric": F(8, 5), "left": F(1, 5)}, None,
-               0.123456, "cvc5: sat, sat (agrees)")
+               0.123456, "cvc5: sat, sat (agrees)", rlimit=1000, rlimit_count=656)
     j = r.to_json()
     assert j == {"id": "TH.continuity", "description": "d", "verdict": "refuted",
                  "counterexample": {"TH.metric": "8/5", "left": "1/5"}, "reason": None,
+                 "budget": {"rlimit": 1000}, "rlimit_count": 656, "reproducible": True,
                  "seconds": 0.1235, "cross_check": "cvc5: sat, sat (agrees)"}
     assert "seconds" not in r.to_json(with_seconds=False)
 

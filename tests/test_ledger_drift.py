@@ -27,6 +27,9 @@ def test_ledger_regenerates_without_drift(tmp_path: Path) -> None:
         if committed["tool"]["z3"] == z3.get_version_string():
             # another z3 version may pick another model: compare witnesses only on the same one
             assert new["counterexample"] == old["counterexample"], new["id"]
+            # ... and spend other work; on the same one, each obligation's fresh context
+            # makes the resource count a function of the query (cageverify.prover.engine)
+            assert (new["budget"], new["rlimit_count"]) == (old["budget"], old["rlimit_count"]), new["id"]
     for f in sorted((tmp_path / "smtlib").glob("*.smt2")):
         assert f.read_text() == (LEDGER / "smtlib" / f.name).read_text(), f.name
     assert sorted(p.name for p in (LEDGER / "smtlib").glob("*.smt2")) == \

@@ -20,7 +20,7 @@ from cageverify.analysis.repair import RepairError, RssRequirement, repair, toml
 from cageverify.analysis.rss import RssParams, SpeedDomain, cage_vs_rss_sweep, required_time_headway
 from cageverify.errors import InputError
 from cageverify.prover import prove
-from cageverify.prover.engine import Verdict
+from cageverify.prover.engine import DEFAULT_RLIMIT, Verdict
 from cageverify.spec import Cage, CageSpec, Segment
 from tests.conftest import BROKEN_DIR, ref_brake, ref_right_limit
 
@@ -78,6 +78,9 @@ def test_bundled_repair_known_answer(bundled: CageSpec, tmp_path: Path) -> None:
     assert out.read_text() == res.toml
     assert specmod.load(out).sha256 == res.spec.sha256
     assert res.proved_in_full
+    # decided under z3's work budget, never cut short by the wall-clock guard (it
+    # used to say "z3 says unknown (canceled)" under load, with a 30 s timeout)
+    assert res.proof is not None and res.proof.reproducible and res.proof.rlimit == DEFAULT_RLIMIT
     assert _all_proved(specmod.load(out))
     # the bundled spec itself is not (TH.continuity): the repair changed the verdict
     assert not _all_proved(bundled)

@@ -267,3 +267,14 @@ def test_to_json_is_exact_text(bundled: specmod.CageSpec) -> None:
     assert check["verdict"] == "refuted" and check["friction"] == "1/2"
     assert all(isinstance(v, str) for v in check["counterexample"].values())
     assert Fraction(check["counterexample"]["d_rss_m"]) > Fraction(check["counterexample"]["gap_m"])
+
+
+def test_rss_budget_is_work_and_in_the_json(bundled: specmod.CageSpec) -> None:
+    """The cage-vs-RSS query runs under z3's work budget: a tiny one is unknown by
+    that budget, the same on any machine (reproducible); the JSON names the budget."""
+    out = cage_vs_rss_sweep(bundled, frictions=[F(1, 2)], rlimit=30).to_json()
+    assert out["budget"] == {"rlimit": 30} and out["reproducible"] is True
+    check = out["checks"][0]
+    assert check["verdict"] == "unknown" and "work budget" in check["reason"] and check["reproducible"]
+    full = cage_vs_rss_sweep(bundled, frictions=[F(1, 2)]).checks[0].result
+    assert full.verdict is Verdict.REFUTED and full.reproducible and full.rlimit_count

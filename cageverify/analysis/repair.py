@@ -117,7 +117,7 @@ from cageverify.analysis.rss import (
 from cageverify.errors import CageverifyError, InputError, InternalError
 from cageverify.io import atomic_write_text
 from cageverify.prover import ProofReport, prove
-from cageverify.prover.engine import Verdict, format_value
+from cageverify.prover.engine import DEFAULT_GUARD_S, DEFAULT_RLIMIT, Verdict, format_value
 from cageverify.spec import Cage, CageSpec, Metric, Segment
 
 log = logging.getLogger(__name__)
@@ -503,12 +503,14 @@ def repair(spec: CageSpec, *, rss: RssRequirement | None = None,
            knot_step: Fraction | int | str = DEFAULT_KNOT_STEP,
            ranges: Mapping[Metric, Fraction | int | str] | None = None, smoothness: float = 0.0,
            solver: str = "CLARABEL", digits: int = 6, out: str | Path | None = None,
-           name: str | None = None, verify: bool = True, timeout_s: float = 30.0) -> RepairResult:
+           name: str | None = None, verify: bool = True, rlimit: int = DEFAULT_RLIMIT,
+           guard_s: float = DEFAULT_GUARD_S) -> RepairResult:
     """The least intrusive continuous, monotone cage above each of ``spec``'s cages.
 
     ``out``: write the repaired spec there (atomically). ``verify``: prove the
     repaired spec (all obligations) and, with ``rss``, run the cage-vs-RSS query
-    on it at each friction value.
+    on it at each friction value, each under a work budget of ``rlimit`` z3
+    units (``guard_s``: only the outer wall-clock guard).
     """
     t0 = time.perf_counter()
     try:
@@ -575,10 +577,10 @@ def repair(spec: CageSpec, *, rss: RssRequirement | None = None,
     _check_read_back(new_spec, repaired)
     if path is not None:
         atomic_write_text(path, text)
-    proof = prove(new_spec, timeout_s=timeout_s) if verify else None
+    proof = prove(new_spec, rlimit=rlimit, guard_s=guard_s) if verify else None
     checks: tuple[RssCheck, ...] = ()
     if verify and rss is not None:
-        checks = tuple(cage_vs_rss(new_spec, mu, rss.params, rss.domain, timeout_s=timeout_s)
+        checks = tuple(cage_vs_rss(new_spec, mu, rss.params, rss.domain, rlimit=rlimit, guard_s=guard_s)
                        for mu in rss.frictions)
     return RepairResult(spec.name, spec.sha256, tuple(repaired), text, new_spec, path, step,
                         float(smoothness), rss, proof, checks, time.perf_counter() - t0)

@@ -78,6 +78,8 @@ from cageverify import rules, runtime
 from cageverify.errors import InputError
 from cageverify.ops import ExactOps, NumpyOps, Ops, Z3Ops
 from cageverify.prover.engine import (
+    DEFAULT_GUARD_S,
+    DEFAULT_RLIMIT,
     Counterexample,
     Query,
     QueryBuilder,
@@ -397,13 +399,15 @@ class RssCheck:
 
 
 def cage_vs_rss(spec: CageSpec, friction: object, params: RssParams | None = None,
-                domain: SpeedDomain | None = None, *, timeout_s: float = 30.0) -> RssCheck:
-    """Prove or refute, with z3, that the cage never leaves the policy alone closer than RSS allows."""
+                domain: SpeedDomain | None = None, *, rlimit: int = DEFAULT_RLIMIT,
+                guard_s: float = DEFAULT_GUARD_S) -> RssCheck:
+    """Prove or refute, with z3, that the cage never leaves the policy alone closer than RSS allows
+    (a work budget of ``rlimit`` z3 units; ``guard_s`` is only the outer wall-clock guard)."""
     params = params or RssParams()
     domain = domain or SpeedDomain()
     mu = check_friction(friction)
     acc = params.at(mu)
-    res = decide(cage_vs_rss_query(spec, mu, params, domain), timeout_s=timeout_s)
+    res = decide(cage_vs_rss_query(spec, mu, params, domain), rlimit=rlimit, guard_s=guard_s)
     return RssCheck(mu, acc, domain, res, required_time_headway(acc, domain))
 
 
@@ -414,6 +418,13 @@ class RssSweep:
     params: RssParams
     domain: SpeedDomain
     checks: tuple[RssCheck, ...] = field(default_factory=tuple)
+    #: z3's work budget per friction value [resource units]
+    rlimit: int = DEFAULT_RLIMIT
+
+    @property
+    def reproducible(self) -> bool:
+        """False when the wall-clock guard cut any verdict short."""
+        return all(c.result.reproducible for c in self.checks)
 
     @property
     def seconds(self) -> float:
@@ -430,20 +441,21 @@ class RssSweep:
     def to_json(self) -> dict[str, Any]:
         return {"spec": {"name": self.spec_name, "sha256": self.spec_sha256},
                 "params": self.params.to_json(), "domain": self.domain.to_json(),
+                "budget": {"rlimit": self.rlimit}, "reproducible": self.reproducible,
                 "checks": [c.to_json() for c in self.checks], "seconds": round(self.seconds, 4)}
 
 
 def cage_vs_rss_sweep(spec: CageSpec, frictions: Iterable[object] = PAPER_FRICTIONS,
                       params: RssParams | None = None, domain: SpeedDomain | None = None, *,
-                      timeout_s: float = 30.0) -> RssSweep:
+                      rlimit: int = DEFAULT_RLIMIT, guard_s: float = DEFAULT_GUARD_S) -> RssSweep:
     """:func:`cage_vs_rss` at each friction value (default: 0.4, 0.5, ..., 1.0, the paper's range)."""
     params = params or RssParams()
     domain = domain or SpeedDomain()
     mus: Sequence[Fraction] = [check_friction(m) for m in frictions]
     if not mus:
         raise RssInputError("rss", "frictions", "give at least one friction value")
-    checks = tuple(cage_vs_rss(spec, mu, params, domain, timeout_s=timeout_s) for mu in mus)
-    return RssSweep(spec.name, spec.sha256, params, domain, checks)
+    checks = tuple(cage_vs_rss(spec, mu, params, domain, rlimit=rlimit, guard_s=guard_s) for mu in mus)
+    return RssSweep(spec.name, spec.sha256, params, domain, checks, rlimit)
 
 
 def _num(x: Fraction | None, nd: int = 3) -> str:
