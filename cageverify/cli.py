@@ -672,9 +672,16 @@ def envelope(
                                            "[m/s], friction, lead's maximum deceleration [m/s^2]); gap=3 [m] "
                                            "instead of th= for a host at rest (v=0).")] = None,
     horizon: Annotated[float, typer.Option(help="Horizon [s] (at 25 Hz).", min=0.04)] = 10.0,
-    timeout: Annotated[float | None, typer.Option(help="z3 time per query [s] (default: 2 for --at, "
-                                                  "0.25 per grid cell; the box paving has 7.5 s and 0.75 s).",
-                                                  min=0.01)] = None,
+    z3_rlimit: Annotated[int | None, typer.Option("--z3-rlimit", help="z3 work budget per query, in resource "
+                                                  "units (default: 150000 for --at, 15000 per grid cell).",
+                                                  min=1)] = None,
+    paving_budget: Annotated[int | None, typer.Option("--paving-budget", help="Box-paving work budget per "
+                                                      "query, in work units: 1 per box mapped, 64 per pass (default: "
+                                                      "100000 for --at, 6000 per grid cell; 0: no paving).",
+                                                      min=0)] = None,
+    guard: Annotated[float | None, typer.Option("--guard", help="Outer wall-clock guard per query, in seconds (default: "
+                                                "none). A verdict it cuts short is unknown and flagged not "
+                                                "reproducible.", min=0.01)] = None,
     jobs: JobsOpt = 2,
     cache: Annotated[bool, typer.Option("--cache/--no-cache", help="Reuse a cached grid result.")] = True,
     standstill: Annotated[bool, typer.Option("--standstill/--no-standstill", help="After the grid, ask per friction "
@@ -701,7 +708,9 @@ def envelope(
             keys = ("v", "gap", "closing", "mu", "decel") if "gap=" in at.replace(" ", "") else \
                 ("v", "th", "closing", "mu", "decel")
             vals = _keyvals(at, "--at", keys)
-            cfg = bmcmod.BmcConfig(horizon_steps=steps, timeout_s=2.0 if timeout is None else timeout)
+            d = bmcmod.BmcConfig()
+            cfg = replace(d, horizon_steps=steps, z3_rlimit=d.z3_rlimit if z3_rlimit is None else z3_rlimit,
+                          paving_budget=d.paving_budget if paving_budget is None else paving_budget, guard_s=guard)
             v, cl = vals["v"], vals["closing"]
             gap = vals["gap"] if "gap" in vals else v * vals["th"]
             box = bmcmod.InitialBox.point(gap_m=gap, v_host_mps=v, v_lead_mps=v - cl)
@@ -714,13 +723,16 @@ def envelope(
             verdicts = [res.verdict]
         else:
             base = envmod.ENVELOPE_CONFIG
-            cfg = replace(base, horizon_steps=steps, timeout_s=base.timeout_s if timeout is None else timeout)
+            cfg = replace(base, horizon_steps=steps, z3_rlimit=base.z3_rlimit if z3_rlimit is None else z3_rlimit,
+                          paving_budget=base.paving_budget if paving_budget is None else paving_budget,
+                          guard_s=guard)
             with Progress(console=err, transient=True, disable=json_out) as prog:
                 task = prog.add_task("envelope cells", total=None)
                 result = envmod.run_envelope(cages, config=cfg, out_dir=out_dir, jobs=jobs, use_cache=cache,
                                              progress=lambda k, n: prog.update(task, completed=k, total=n))
             envmod.plot_envelope(result, out_dir / "envelope.png")
-            still = [] if not standstill else envmod.standstill(cages, result.grid.friction, out_dir=out_dir)
+            still = [] if not standstill else envmod.standstill(
+                cages, result.grid.friction, out_dir=out_dir, config=replace(bmcmod.BmcConfig(), guard_s=guard))
             if json_out:
                 print(json.dumps(result.to_json() | {"standstill": still}, indent=2))
             else:
@@ -740,7 +752,11 @@ def envelope(
                           {v.value: counts.get(v, 0) for v in Verdict} | {"cells": len(result.cells),
                                                                            "checks": checks},
                           spec=cages, command=sys.argv,
-                          images={str(out_dir / "envelope.png"): "the envelope: proved, refuted, unknown cells"})
+                          images={str(out_dir / "envelope.png"): "the envelope: proved, refuted, unknown cells"},
+                          budgets={"per_cell": bmcmod.budget_json(cfg),
+                                   "standstill": bmcmod.budget_json(replace(bmcmod.BmcConfig(), guard_s=guard))},
+                          reproducible=all(c.reproducible for c in result.cells)
+                          and all(r.get("reproducible", True) for r in still))
     except InputError as e:
         _fail(e)
     if Verdict.ERROR in verdicts:

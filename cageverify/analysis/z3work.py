@@ -16,7 +16,11 @@ Why each part:
   re-solve from scratch (a 12-step BMC query went from 9 s to over 60 s).
 * **wall-clock guard** (optional, outer): a verdict it cuts short is ``unknown``
   with the reason "wall-clock guard" and :attr:`BudgetedSolver.guard_hit` set, so
-  callers flag it as not reproducible.
+  callers flag it as not reproducible. An ``unknown`` is classified by the
+  prover's :func:`~cageverify.prover.engine.classify_unknown`, so every z3 user
+  says the same thing for the same cause. (The prover's ``Budgeted`` arms one
+  obligation's solver the same way; this class adds the own context, the
+  translation and the push-aware arming the BMC unrolling needs.)
 """
 
 from __future__ import annotations
@@ -26,7 +30,9 @@ from typing import Any
 
 import z3
 
-GUARD_REASON = "wall-clock guard"
+from cageverify.prover.engine import WALL_CLOCK_GUARD, budget_reason, classify_unknown
+
+GUARD_REASON = WALL_CLOCK_GUARD
 
 
 class BudgetedSolver:
@@ -85,7 +91,7 @@ class BudgetedSolver:
         self.reason = None
         left = self.rlimit - self.used
         if left <= 0:
-            self.reason = f"z3 work budget exhausted (rlimit {self.rlimit})"
+            self.reason = budget_reason(self.rlimit)
             return False
         if self.guard_deadline is not None:
             t = self.guard_deadline - time.perf_counter()
@@ -124,15 +130,10 @@ class BudgetedSolver:
             return z3.unknown
         self.reason = None
         r = self.solver.check()
-        if r == z3.unknown:
-            why = self.solver.reason_unknown()
-            if self.guard_deadline is not None and time.perf_counter() >= self.guard_deadline:
-                self.guard_hit, self.reason = True, GUARD_REASON
-            elif why in ("canceled", "max. resource limit exceeded", "resource limits reached") \
-                    or self.used >= self.rlimit:
-                self.reason = f"z3 work budget exhausted (rlimit {self.rlimit})"
-            else:
-                self.reason = f"z3 says unknown ({why})"
+        if r == z3.unknown:  # one classification for every z3 user (prover.engine)
+            past = self.guard_deadline is not None and time.perf_counter() >= self.guard_deadline
+            self.reason, reproducible = classify_unknown(self.solver.reason_unknown(), self.used, self.rlimit, past)
+            self.guard_hit = not reproducible
         return r
 
 
