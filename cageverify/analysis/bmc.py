@@ -384,7 +384,7 @@ class BmcConfig:
     horizon_steps: int = 250  # N [steps]; 250 = 10 s at 25 Hz
     check_every: int = 25  # [steps] check for a collision every this many steps (and at N)
     margin_m: Fraction = Fraction(1, 20)  # [m] first ask for gap <= -margin (robust replay)
-    z3_rlimit: int = 500_000  # [z3 resource units] work budget of the z3 part of one query (~2-5 s here)
+    z3_rlimit: int = 150_000  # [z3 resource units] work budget of the z3 part of one query (~2-10 s here)
     pwl_pieces: int = 4  # pieces of the piecewise-linear envelopes of v^2 and P / v
     grid_subdivisions: int = 2  # cells per cage segment for TH/TTC used as values
     falsify: bool = True  # try the obvious adversaries in the simulator first

@@ -154,7 +154,7 @@ class EnvelopeGrid:
 #: the envelope's BMC defaults: small paving and z3 work budgets and 512 random adversaries
 #: per cell (the grid must fit in minutes; budgets count work, so the grid's verdicts are the
 #: same on any machine under any load)
-ENVELOPE_CONFIG = BmcConfig(z3_rlimit=50_000, paving_budget=6_000, search_candidates=512)
+ENVELOPE_CONFIG = BmcConfig(z3_rlimit=15_000, paving_budget=6_000, search_candidates=512)
 
 
 @dataclass(frozen=True)
