@@ -363,10 +363,14 @@ class Hasher:
         self._memo: dict[Path, str | None] = {}
 
     def __call__(self, path: Path) -> str | None:
-        """The hash, or None when nothing is at ``path``."""
+        """The hash, or None when nothing is at ``path``; a file that cannot be read is an
+        EvidenceError naming it."""
         key = path.resolve()
         if key not in self._memo:
-            self._memo[key] = sha256_path(key) if key.exists() else None
+            try:
+                self._memo[key] = sha256_path(key) if key.exists() else None
+            except OSError as e:
+                raise EvidenceError(path, None, f"cannot read: {e.strerror or e}") from None
         return self._memo[key]
 
 

@@ -599,3 +599,18 @@ def test_write_digests_refuses_folders_duplicates_and_reserved_details(tree: Pat
     with pytest.raises(ev.EvidenceError, match="reserved"):
         ev.write_digests(tree / "d.json", tree, files, details={files[0]: {"sha256": "x"}})
     assert not (tree / "d.json").exists()
+
+
+def test_a_file_that_cannot_be_read_is_named_not_a_crash(tree: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    rec = _record(tree)
+    real = ev.sha256_path
+
+    def denied(path: Path) -> str:
+        if path.name == "spec.toml":
+            raise PermissionError(13, "Permission denied")
+        return real(path)
+
+    monkeypatch.setattr(ev, "sha256_path", denied)
+    with pytest.raises(ev.EvidenceError) as e:
+        ev.status(rec, tree)
+    assert str(e.value) == f"{tree / 'spec.toml'}: cannot read: Permission denied"

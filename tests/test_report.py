@@ -785,3 +785,21 @@ def test_the_committed_pdf_is_what_a_fresh_clone_builds(tmp_path: Path) -> None:
     assert not missing, missing
     assert res.path.read_bytes() == (REPO / "reports" / "safety_case.pdf").read_bytes(), (
         "reports/safety_case.pdf is not what `cageverify report build` makes from the repository: run `make report`")
+
+
+def test_hostile_evidence_text_never_breaks_the_layout(tmp_path: Path) -> None:
+    """Long titles, a word of 20,000 characters, a table cell and a figure of 5,000, control
+    characters and symbols outside the PDF fonts: the PDF is made, the texts go to the annex."""
+    case, evd = make_sample(tmp_path)
+    word = "x" * 20000
+    rec = ev.load(evd / "EV-audit-sample.json")
+    ev.write_to(evd, dataclasses.replace(
+        rec, verdict=ev.Verdict.FAIL, title="a title " * 400,
+        checks=tuple(ev.Check(f"check{i}", ev.Verdict.FAIL, word if i == 0 else "\u2264\u221e\x07 " * 900)
+                     for i in range(40)),
+        figures={"reason": "because " * 700, "n": 3},
+        tables=(ev.Table("t", ("a", "b"), (("y" * 5000, 1), ("z", 2.5))),)))
+    res = builder.build(case, evd, tmp_path / "case.pdf", tmp_path)
+    assert res.pages > 5 and res.evidence["EV-audit-sample"].state is ev.State.FAILED
+    text = pdf_text(res.path)
+    assert "12 Annex: full texts" in text
