@@ -23,8 +23,9 @@ lint: $(STAMP)
 typecheck: $(STAMP)
 	$(BIN)/mypy cageverify
 
+# two workers (pytest-xdist), one module per worker at a time: the machines here have 2 cores
 pytest: $(STAMP)
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -n 2 --dist loadscope
 
 test: lint typecheck pytest mutation-fast
 
@@ -40,6 +41,7 @@ bench: $(STAMP)
 	$(BIN)/python bench/bench_env.py
 	$(BIN)/python bench/bench_audit.py
 	$(BIN)/python bench/bench_bmc.py
+	$(BIN)/python bench/bench_determinism.py
 
 ledger: $(STAMP)
 	$(BIN)/cageverify prove --ledger proofs/kuutti2021 > /dev/null; rc=$$?; [ $$rc -le 1 ] || exit $$rc

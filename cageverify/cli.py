@@ -114,7 +114,8 @@ def prove(
     if evidence:
         from cageverify import records
 
-        _evidence(records.prove, evidence, report, cages, ledger_dir=ledger, command=sys.argv)
+        _evidence(records.prove, evidence, report, cages, ledger_dir=ledger, command=sys.argv,
+                  budgets={"z3_rlimit": report.rlimit, "guard_s": timeout}, reproducible=report.reproducible)
     if json_out:
         print(json.dumps(report.to_json(), indent=2))
     else:
@@ -814,7 +815,8 @@ def rss(
     if evidence:
         from cageverify import records
 
-        _evidence(records.rss, evidence, sweep, spec=cages, command=sys.argv)
+        _evidence(records.rss, evidence, sweep, spec=cages, command=sys.argv,
+                  budgets={"z3_rlimit": sweep.rlimit, "guard_s": timeout}, reproducible=sweep.reproducible)
     if json_out:
         print(json.dumps(sweep.to_json(), indent=2))
     else:
@@ -854,7 +856,9 @@ def repair(
     if evidence:
         from cageverify import records
 
-        _evidence(records.repair, evidence, res, spec=cages, command=sys.argv)
+        _evidence(records.repair, evidence, res, spec=cages, command=sys.argv,
+                  budgets={"z3_rlimit": rlimit, "guard_s": timeout},
+                  reproducible=res.proof is None or res.proof.reproducible)
     if json_out:
         print(json.dumps(res.to_json(), indent=2))
     else:
