@@ -47,6 +47,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGE = "cageverify"
 SUITES = "property_tests"
+#: property suites that do not exercise the rules every mutant changes (rules.py): the
+#: closed-loop verdict-order suite decides BMC queries for a minute and cannot kill one
+NOT_ABOUT_THE_RULES = ["property_tests/test_60_verdict_order.py"]
 PROFILE = "mutation"  # registered in property_tests/conftest.py
 
 
@@ -307,6 +310,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.jobs < 1:
         ap.error("--jobs must be at least 1")
+    args.ignore = [*NOT_ABOUT_THE_RULES, *args.ignore]
 
     mutants = [m for m in CATALOGUE if m.fast] if args.fast else list(CATALOGUE)
     if args.only:

@@ -14,7 +14,6 @@ import concurrent.futures as cf
 import dataclasses
 import multiprocessing as mp
 from fractions import Fraction
-from pathlib import Path
 from typing import Any
 
 import pytest
@@ -28,7 +27,15 @@ from cageverify.sim.dynamics import VehicleParams
 
 from .budget import examples
 
-TOY = Path(__file__).resolve().parents[1] / "tests" / "specs" / "toy"
+
+def _toy(name: str, above: int, upto: int, brake: int) -> specmod.CageSpec:
+    """A one-segment TH cage (as tests/specs/toy/, written here: bench/mutation.py copies
+    only cageverify/ and property_tests/)."""
+    return specmod.loads(f'name = "{name}"\n[[cage]]\nname = "TH"\nmetric = "time_headway"\nabove = {above}\n'
+                         f'segments = [{{ upto = {upto}, slope = 0, intercept = {brake} }}]\n', name)
+
+
+POOL_SIZE = 8
 #: z3 is off: its determinism across contexts is tested in tests/test_soundness_regressions.py,
 #: and a BMC unrolling costs seconds per query (this suite runs in CI)
 CFG = BmcConfig(horizon_steps=100, paving_budget=3_000, use_z3=False, search_candidates=64)
@@ -36,9 +43,9 @@ CFG = BmcConfig(horizon_steps=100, paving_budget=3_000, use_z3=False, search_can
 
 def _pool() -> list[tuple[Any, ...]]:
     bundled = specmod.resolve(None)
-    never = specmod.load(TOY / "never_brake.toml")
-    always = specmod.load(TOY / "always_brake.toml")
-    full = specmod.load(TOY / "full_brake_below_10s.toml")
+    never = _toy("toy_never_brake", 0, 1, 0)
+    always = _toy("toy_always_brake", 1, 1, 1)
+    full = _toy("toy_full_brake_below_10s", 0, 10, 1)
     mixed = dataclasses.replace(always, cages=never.cages)  # always's hash and name, never's cages
     renamed = dataclasses.replace(full, name="other", sha256="0" * 64)  # same cages, other identity
     point = InitialBox.point(gap_m=50, v_host_mps=25, v_lead_mps=25)
@@ -68,6 +75,7 @@ def _fresh(i: int) -> tuple[Any, ...]:
 def reference() -> list[tuple[Any, ...]]:
     """Each query's answer in a process of its own (spawned: nothing inherited)."""
     n = len(_pool())
+    assert n == POOL_SIZE
     with cf.ProcessPoolExecutor(max_workers=2, mp_context=mp.get_context("spawn"), max_tasks_per_child=1) as ex:
         return list(ex.map(_fresh, range(n)))
 
@@ -80,7 +88,7 @@ def test_the_pool_has_every_kind_of_answer(reference: list[tuple[Any, ...]]) -> 
     assert reference[2][0] == reference[0][0] == "refuted"
 
 
-@given(order=st.lists(st.integers(0, len(_pool()) - 1), min_size=3, max_size=6))
+@given(order=st.lists(st.integers(0, POOL_SIZE - 1), min_size=3, max_size=6))
 @examples(0.02, minimum=3)
 def test_any_order_in_one_process_gives_the_fresh_answers(reference: list[tuple[Any, ...]],
                                                           order: list[int]) -> None:
