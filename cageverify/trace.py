@@ -44,6 +44,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from cageverify import __version__
+from cageverify.errors import InputError
+from cageverify.io import check_regular_file, decode_text, loads_json
 
 META_KEY = b"cageverify"
 STATE_COLUMNS = ("gap_m", "v_host_mps", "v_lead_mps", "a_host_mps2", "a_lead_mps2", "mu")
@@ -129,7 +131,27 @@ class TraceWriter:
             self.abort()
 
 
+#: the most a trace file may be (a 5-minute episode at 25 Hz is well under a megabyte) and
+#: the most its cageverify metadata may be (it embeds the spec's text)
+MAX_TRACE_BYTES = 2**30
+MAX_META_BYTES = 4 * 2**20
+
+
 def read_meta(path: str | Path) -> dict[str, Any]:
-    md = pq.read_metadata(path).metadata or {}
+    """The cageverify metadata of a trace file: an untrusted JSON object, bounded in size and
+    nesting, or an :class:`~cageverify.errors.InputError` naming the file."""
+    p = Path(path)
+    check_regular_file(p, max_bytes=MAX_TRACE_BYTES)
+    try:
+        md = pq.read_metadata(p).metadata or {}
+    except (pa.ArrowException, OSError, ValueError) as err:
+        raise InputError(p, None, f"not a readable Parquet file ({str(err).strip()[:160]})") from None
     raw = md.get(META_KEY)
-    return json.loads(raw) if raw else {}
+    if not raw:
+        return {}
+    if len(raw) > MAX_META_BYTES:
+        raise InputError(p, "metadata", f"{len(raw)} bytes of metadata, more than the {MAX_META_BYTES} accepted")
+    doc = loads_json(decode_text(raw, p, "metadata"), f"{p} (metadata)", allow_nan=True)  # written by json.dumps
+    if not isinstance(doc, dict):
+        raise InputError(p, "metadata", f"must be a JSON object, got {type(doc).__name__}")
+    return doc

@@ -176,7 +176,7 @@ def test_each_wellformedness_rule_rejects_its_bad_case(tmp_path: Path, rule: str
 
 
 @pytest.mark.parametrize(("text", "problem"), [
-    ("schema = 1\ntitle = [", "not TOML"),
+    ("schema = 1\ntitle = [", "not valid TOML"),
     ('schema = 2\ntitle = "t"\n[[goal]]\nid = "G0"\ntext = "x"\nundeveloped = true\n', "unsupported schema"),
     ('schema = 1\ntitle = "t"\n', "goal: missing"),
 ])
@@ -185,7 +185,7 @@ def test_unreadable_case_files_are_input_errors(tmp_path: Path, text: str, probl
     p.write_text(text, encoding="utf-8")
     with pytest.raises(CaseError, match=problem):
         gsn.load(p)
-    with pytest.raises(CaseError, match="no such safety-case file"):
+    with pytest.raises(CaseError, match="no such file"):
         gsn.load(tmp_path / "absent.toml")
 
 

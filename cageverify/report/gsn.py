@@ -56,7 +56,6 @@ plus ``[[strategy]]``, ``[[context]]``, ``[[assumption]]``, ``[[justification]]`
 from __future__ import annotations
 
 import hashlib
-import tomllib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from enum import Enum
@@ -65,6 +64,7 @@ from typing import Any
 
 from cageverify import evidence as ev
 from cageverify.errors import InputError
+from cageverify.io import decode_text, loads_toml, read_bytes
 
 SCHEMA = 1
 
@@ -301,21 +301,20 @@ def _parse_citation(source: Path, where: str, text: str) -> Citation:
     return Citation(rec, check if sep else None)
 
 
+#: the most a case file may be (the bundled one is about 30 kB)
+MAX_CASE_BYTES = 4 * 2**20
+
+
 def load(path: str | Path) -> Case:
     """Read and check a case file (see the module docstring for the format)."""
     path = Path(path)
     try:
-        raw = path.read_bytes()
-    except FileNotFoundError:
-        raise CaseError(path, None, "no such safety-case file") from None
-    except OSError as e:
-        raise CaseError(path, None, f"cannot read: {e.strerror or e}") from None
-    try:
-        doc = tomllib.loads(raw.decode("utf-8"))
-    except UnicodeDecodeError as e:
-        raise CaseError(path, None, f"not UTF-8 text (byte {e.start})") from None
-    except tomllib.TOMLDecodeError as e:
-        raise CaseError(path, None, f"not TOML: {e}") from None
+        raw = read_bytes(path, max_bytes=MAX_CASE_BYTES)
+        doc = loads_toml(decode_text(raw, path), path)
+    except CaseError:
+        raise
+    except InputError as e:
+        raise CaseError(e.source, e.field, e.problem) from None
     return parse(doc, path, hashlib.sha256(raw).hexdigest())
 
 
