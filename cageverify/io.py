@@ -272,7 +272,7 @@ def loads_toml(text: str, source: str | Path, *, max_depth: int = MAX_DEPTH,
         return tomllib.loads(text, parse_float=parse_float)
     except RecursionError:
         raise InputError(source, None, "not valid TOML: nested too deeply") from None
-    except tomllib.TOMLDecodeError as e:
+    except (tomllib.TOMLDecodeError, ValueError) as e:  # ValueError: e.g. an integer of 5,000 digits
         raise InputError(source, None, f"not valid TOML: {e}") from None
 
 
