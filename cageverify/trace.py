@@ -151,7 +151,10 @@ def read_meta(path: str | Path) -> dict[str, Any]:
         return {}
     if len(raw) > MAX_META_BYTES:
         raise InputError(p, "metadata", f"{len(raw)} bytes of metadata, more than the {MAX_META_BYTES} accepted")
-    doc = loads_json(decode_text(raw, p, "metadata"), f"{p} (metadata)", allow_nan=True)  # written by json.dumps
+    try:
+        doc = loads_json(decode_text(raw, p, "metadata"), p, allow_nan=True)  # written by json.dumps
+    except InputError as err:
+        raise InputError(p, "metadata", err.problem) from None
     if not isinstance(doc, dict):
         raise InputError(p, "metadata", f"must be a JSON object, got {type(doc).__name__}")
     return doc
