@@ -80,12 +80,24 @@ def plot_spec(spec: CageSpec, out: str | Path, *, check_jumps: bool = True) -> l
 
 
 def save_figure(fig: Any, out: str | Path) -> Path:
-    """Lay out, write (format from the suffix, no software stamp in PNGs) and close a figure."""
+    """Lay out, write (format from the suffix, no software stamp in PNGs) and close a figure.
+
+    The figure is rendered to memory first and then written with
+    :func:`~cageverify.io.atomic_write_bytes`: a run killed while matplotlib renders leaves the
+    old image (or none) at ``out``, never an empty or half-written one."""
+    from io import BytesIO
+
     import matplotlib.pyplot as plt
 
-    fig.tight_layout()
+    from cageverify.io import atomic_write_bytes
+
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=120, metadata={"Software": None} if out.suffix == ".png" else None)
-    plt.close(fig)
+    try:
+        fig.tight_layout()
+        buf = BytesIO()
+        fmt = out.suffix.lower().removeprefix(".") or None
+        fig.savefig(buf, format=fmt, dpi=120, metadata={"Software": None} if fmt == "png" else None)
+        atomic_write_bytes(out, buf.getvalue())
+    finally:
+        plt.close(fig)
     return out
