@@ -2,22 +2,69 @@
 
 Table 1 of the paper (PAPER.md) gives the network hyperparameters; the rest
 (schedule, budget, which action the replay buffer stores) are our documented
-choices. A config is a TOML file of these field names; unknown or mistyped
-fields are a one-line error naming the file and the field (exit code 2).
+choices. A config is a TOML file of these field names; unknown, mistyped or
+out-of-range fields are a one-line error naming the file and the field (exit
+code 2), e.g. ``cfg.toml: actor_lr: must be a finite number in (0, 1], got nan``.
+
+Two kinds of range: what a value must satisfy to mean anything (a finite,
+positive learning rate; a warm-up of zero steps or more) holds for every
+:class:`TrainConfig`, however it is made; how large a size a *file* may ask for
+(:data:`SIZE_LIMITS`, so that a config from someone else cannot ask for many GB
+or years of compute) is checked by :func:`load`.
 """
 
 from __future__ import annotations
 
-import tomllib
+import math
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 from typing import Any
 
 from cageverify.errors import InputError
+from cageverify.io import load_toml, safe_component
 
 
 class ConfigError(InputError):
     """A training config that cannot be read or is malformed."""
+
+
+class ConfigValueError(ValueError):
+    """A field of a :class:`TrainConfig` out of its range (``load`` names the file with it)."""
+
+    def __init__(self, field: str, problem: str) -> None:
+        self.field, self.problem = field, problem
+        super().__init__(f"{field}: {problem}")
+
+
+#: the largest size a config file may ask for, per field, with the paper's value (Table 1,
+#: PAPER.md) or ours beside it. The memory an update and the replay need grow with these:
+#:
+#: * replay: 52 bytes per stored step (4 + 4 float32 observations, 3 float32, 1 int64),
+#:   so Table 1's 1e6 steps are 52 MB and the bound of 1e7 is 520 MB;
+#: * one update: activations of ``batch_size x seq_len x hidden`` float32 numbers per
+#:   layer, about 30 such tensors (3 feed-forward layers and the LSTM's gates, forward and
+#:   backward, actor, critic and their targets): Table 1's 64 x 8 x 50 is ~3 MB, the bounds'
+#:   512 x 64 x 256 ~1 GB, the most any combination of in-range values asks for;
+#: * weights: ``hidden^2`` per layer, tiny at 256.
+#:
+#: Together at most ~1.5 GB, on a problem with 4 inputs the paper solves with 50 units. The
+#: schedule bounds cap compute, not memory: 20 x the paper's 5000 episodes, episodes of an
+#: hour at 25 Hz (ours: 5 min), 256 parallel episodes (ours: 16).
+SIZE_LIMITS: dict[str, tuple[int, str]] = {
+    "hidden": (256, "Table 1: 50"),
+    "lstm_units": (256, "Table 1: 16"),
+    "batch_size": (512, "Table 1: 64"),
+    "replay_size": (10_000_000, "Table 1: 1e6"),
+    "seq_len": (64, "ours: 8"),
+    "episodes": (100_000, "the paper: 5000"),
+    "num_envs": (256, "ours: 16"),
+    "episode_steps": (90_000, "ours: 7500, 5 min at 25 Hz"),
+    "env_steps_per_update": (1_000_000, "ours: 16"),
+    "warmup_steps": (10_000_000_000, "ours: 20000"),
+}
+
+#: the seeds numpy's SeedSequence and torch.manual_seed both take
+_SEED_MAX = 2**32 - 1
 
 
 @dataclass(frozen=True)
@@ -61,16 +108,29 @@ class TrainConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
+        """What every field must satisfy to mean anything; a ConfigValueError names the field."""
         if self.architecture not in ("deep", "shallow"):
-            raise ValueError(f"architecture must be 'deep' or 'shallow', not {self.architecture!r}")
+            raise ConfigValueError("architecture", f"must be 'deep' or 'shallow', not {self.architecture!r}")
         if self.stored_action not in ("policy", "applied"):
-            raise ValueError(f"stored_action must be 'policy' or 'applied', not {self.stored_action!r}")
+            raise ConfigValueError("stored_action", f"must be 'policy' or 'applied', not {self.stored_action!r}")
         for f in ("hidden", "lstm_units", "batch_size", "replay_size", "episodes", "num_envs",
                   "episode_steps", "seq_len", "env_steps_per_update"):
-            if getattr(self, f) < 1:
-                raise ValueError(f"{f} must be at least 1")
-        if not 0 < self.gamma <= 1 or not 0 < self.tau <= 1:
-            raise ValueError("gamma and tau must be in (0, 1]")
+            _int_at_least(f, getattr(self, f), 1)
+        _int_at_least("warmup_steps", self.warmup_steps, 0)
+        _int_at_least("seed", self.seed, 0)
+        if self.seed > _SEED_MAX:
+            raise ConfigValueError("seed", f"must be at most 2**32 - 1, got {self.seed}")
+        # rates: Adam's step and the target mixing are fractions of a parameter's scale; above 1
+        # they only diverge. gamma = 1 and decay = 1 are allowed (no discount, constant noise).
+        for f in ("actor_lr", "critic_lr", "gamma", "tau", "noise_decay"):
+            _float_in(f, getattr(self, f), "in (0, 1]", lambda x: 0 < x <= 1)
+        _float_in("max_grad_norm", self.max_grad_norm, "> 0", lambda x: x > 0)
+        for f in ("noise_scale", "ou_sigma"):
+            _float_in(f, getattr(self, f), ">= 0", lambda x: x >= 0)
+        # the OU process x += theta (mu - x) + sigma N(0, 1), once per step: theta in [0, 1] keeps it
+        # from oscillating (|1 - theta| > 1 diverges); mu is a pedal value in [-1, 1]
+        _float_in("ou_theta", self.ou_theta, "in [0, 1]", lambda x: 0 <= x <= 1)
+        _float_in("ou_mu", self.ou_mu, "in [-1, 1]", lambda x: -1 <= x <= 1)
 
     @property
     def window(self) -> int:
@@ -81,19 +141,42 @@ class TrainConfig:
         return asdict(self)
 
 
+def _int_at_least(field: str, value: int, lo: int) -> None:
+    if value < lo:
+        raise ConfigValueError(field, f"must be at least {lo}, got {value}")
+
+
+def _float_in(field: str, value: float, wanted: str, ok: Any) -> None:
+    if not (math.isfinite(value) and ok(value)):
+        raise ConfigValueError(field, f"must be a finite number {wanted}, got {value!r}")
+
+
+def check_sizes(cfg: TrainConfig) -> None:
+    """Every size within :data:`SIZE_LIMITS`, else a ConfigValueError naming the field."""
+    for f, (hi, ours) in SIZE_LIMITS.items():
+        value = getattr(cfg, f)
+        if value > hi:
+            shown = f"{value:.3g}" if value >= 10**12 else f"{value:,}"
+            raise ConfigValueError(f, f"must be at most {hi:,} ({ours}), got {shown}")
+
+
 def read_toml(p: Path) -> dict[str, Any]:
-    """A config file's TOML document; an unreadable or malformed file is a ConfigError."""
+    """A config file's TOML document (a regular file of bounded size and nesting, see
+    :func:`cageverify.io.load_toml`); an unreadable or malformed file is a ConfigError."""
     try:
-        return tomllib.loads(p.read_text(encoding="utf-8"))
-    except OSError as err:
-        raise ConfigError(p, None, f"cannot read file: {err.strerror or err}") from None
-    except tomllib.TOMLDecodeError as err:
-        raise ConfigError(p, None, f"not valid TOML: {err}") from None
-    except UnicodeDecodeError:
-        raise ConfigError(p, None, "not UTF-8 text") from None
+        return load_toml(p)
+    except InputError as err:
+        raise ConfigError(err.source, err.field, err.problem) from None
+    except ValueError as err:  # tomllib's int(): an integer of more than 4300 digits
+        raise ConfigError(p, None, f"not valid TOML: {str(err).split(';')[0]}") from None
 
 
 def load(path: str | Path, **overrides: Any) -> TrainConfig:
+    """The config of a TOML file, with command-line ``overrides`` (None: not given).
+
+    Every field is type- and range-checked (:meth:`TrainConfig.__post_init__`,
+    :func:`check_sizes`); a problem of the file names the file and the field, a problem of
+    an override names its option (``--episodes``)."""
     p = Path(path)
     doc = read_toml(p)
     known = {f.name: f for f in fields(TrainConfig)}
@@ -109,8 +192,23 @@ def load(path: str | Path, **overrides: Any) -> TrainConfig:
         if not ok:
             raise ConfigError(p, key, f"expected {want.__name__}, got {type(val).__name__}")
         values[key] = val
+    if "name" in values:  # it names the run folder and the exported policy
+        try:
+            safe_component(values["name"], p, "name")
+        except InputError as err:
+            raise ConfigError(p, "name", err.problem) from None
     try:
         cfg = TrainConfig(**values)
-        return replace(cfg, **{k: v for k, v in overrides.items() if v is not None})
-    except ValueError as err:
-        raise ConfigError(p, None, str(err)) from None
+        check_sizes(cfg)
+    except ConfigValueError as err:
+        raise ConfigError(p, err.field, err.problem) from None
+    given = {k: v for k, v in overrides.items() if v is not None}
+    for k in given:
+        if k not in known:
+            raise ConfigError(None, f"--{k.replace('_', '-')}", "not a training config field")
+    try:
+        cfg = replace(cfg, **given)
+        check_sizes(cfg)
+    except ConfigValueError as err:
+        raise ConfigError(None, f"--{err.field.replace('_', '-')}", err.problem) from None
+    return cfg
