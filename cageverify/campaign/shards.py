@@ -16,13 +16,19 @@ definition (task, parameters) and of the cageverify source it runs (results
 of other code are never reused: those shards run again); a rerun skips finished shards, so a campaign interrupted at any
 point resumes from them, and a campaign grown by more policies runs only
 theirs. A folder whose shard of the same name was defined differently is
-refused (``--fresh`` starts over). The result file is written (atomically) only after
-the shard's files, so a half-gathered shard is simply run again.
+refused (``--fresh`` starts over).
+
+A campaign folder is written as a whole or not at all, shard by shard: a shard's files are
+gathered into a hidden staging folder beside ``OUT/<key>/`` and renamed into place, and only
+then is its result file written (atomically). A reader therefore sees a shard either finished
+(its result and every file it names) or not at all, and a run killed at any point leaves no
+result that names files it did not write; the next run simply runs that shard again. A
+folder is locked for the whole run (:func:`locked`): a second run into it is refused at once.
 
 Backends:
 
 * ``local``: ``jobs`` worker processes (``spawn``; ``jobs = 1`` runs in this
-  process);
+  process), each killed by the kernel if this process dies, even by SIGKILL;
 * ``ray``: one Ray task per shard on the cluster at ``address`` (``None``
   starts a local Ray instance with ``jobs`` CPUs). Files come back in the
   task's return value, so workers need no shared file system.
@@ -35,6 +41,7 @@ backend ran them (tested).
 from __future__ import annotations
 
 import concurrent.futures as cf
+import contextlib
 import hashlib
 import importlib
 import json
@@ -50,7 +57,15 @@ from typing import Any
 
 from cageverify import __version__
 from cageverify.errors import InputError
-from cageverify.io import atomic_write_bytes, atomic_write_text, package_digest
+from cageverify.io import (
+    atomic_write_bytes,
+    atomic_write_text,
+    die_with_parent,
+    folder_lock,
+    loads_json,
+    package_digest,
+    read_text,
+)
 
 BACKENDS = ("local", "ray")
 _KEY = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]*$")
@@ -126,21 +141,67 @@ def _manifest(shards: Sequence[Shard], meta: dict[str, Any]) -> dict[str, Any]:
                        for s in shards]}
 
 
+#: the largest shard result file read back (a naturalistic shard of 60 episodes is ~250 kB)
+_MAX_RESULT_BYTES = 256 * 2**20
+
+_HELD: dict[Path, int] = {}  # folders this process holds the lock of, and how many blocks hold it
+
+
+@contextlib.contextmanager
+def locked(folder: str | Path, option: str | None = None) -> Iterator[None]:
+    """Hold :func:`cageverify.io.folder_lock` on ``folder`` for the block: another process
+    writing into it gets one InputError line ("in use by another cageverify run (pid N)").
+
+    Re-entrant within a process, so a command can hold its campaign folder for the whole
+    run (shards, summaries, evidence) around :func:`run`, which holds it for the shards
+    (two ``flock`` locks of one process on one file would refuse each other)."""
+    key = Path(folder).resolve()
+    if key in _HELD:
+        _HELD[key] += 1
+        try:
+            yield
+        finally:
+            _HELD[key] -= 1
+        return
+    with folder_lock(folder, option):
+        _HELD[key] = 1
+        try:
+            yield
+        finally:
+            del _HELD[key]
+
+
+def _manifest_definitions(path: Path) -> dict[str, str]:
+    """The shard definitions of an existing manifest, by key; an unreadable or malformed one
+    is a CampaignError (never a traceback, never a hang on a FIFO)."""
+    try:
+        old = loads_json(read_text(path), path)
+    except InputError as err:
+        raise CampaignError(path, None, f"unreadable campaign manifest ({err.problem})") from None
+    rows = old.get("shards", []) if isinstance(old, dict) else None
+    if not isinstance(rows, list):
+        raise CampaignError(path, "shards", "not a campaign manifest (expected a list of shards)")
+    before: dict[str, str] = {}
+    for i, row in enumerate(rows):
+        if not isinstance(row, dict) or not isinstance(row.get("key"), str) \
+                or not isinstance(row.get("definition", ""), str):
+            raise CampaignError(path, f"shards[{i}]", "not a shard entry (expected key and definition strings)")
+        if "definition" in row:
+            before[row["key"]] = row["definition"]
+    return before
+
+
 def _check_folder(out: Path, shards: Sequence[Shard], meta: dict[str, Any]) -> None:
     keys = [s.key for s in shards]
     if len(set(keys)) != len(keys):
         raise ValueError("shard keys must be unique")
     path = out / "campaign.json"
     new = _manifest(shards, meta)
-    if path.exists():
-        try:
-            old = json.loads(path.read_text(encoding="utf-8"))
-        except (OSError, ValueError) as err:
-            raise CampaignError(path, None, f"unreadable campaign manifest ({err})") from None
+    if os.path.lexists(path):
         # shards may be added to a campaign (another policy), but a shard of the same name
         # must mean the same computation, or its stored result would be taken for the new one
         # (results of other code are simply run again: finished() compares the full digest)
-        before = {s.get("key"): s["definition"] for s in old.get("shards", []) if "definition" in s}
+        before = _manifest_definitions(path)
         for s in new["shards"]:
             if before.get(s["key"], s["definition"]) != s["definition"]:
                 raise CampaignError(path, f"shards.{s['key']}", "this folder holds a different campaign "
@@ -152,23 +213,42 @@ def _check_folder(out: Path, shards: Sequence[Shard], meta: dict[str, Any]) -> N
 def finished(out: Path, shard: Shard) -> dict[str, Any] | None:
     """The stored result of a shard, if it finished with this definition."""
     path = out / "shards" / f"{shard.key}.json"
-    try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, ValueError):
+    try:  # a missing, torn, foreign or non-file result (a FIFO) is simply not finished
+        doc = loads_json(read_text(path, max_bytes=_MAX_RESULT_BYTES), path, allow_nan=True)
+    except InputError:
         return None
-    return doc["result"] if doc.get("digest") == shard.digest else None
+    if not isinstance(doc, dict) or doc.get("digest") != shard.digest or not isinstance(doc.get("result"), dict):
+        return None
+    return doc["result"]
+
+
+def _staging(out: Path, shard: Shard) -> Path:
+    """Where a shard's files are gathered before they are renamed to ``out/<key>`` (hidden,
+    beside it, so the rename stays on one file system)."""
+    return out / f".{shard.key}.staging"
 
 
 def _store(out: Path, shard: Shard, gathered: Gathered) -> dict[str, Any]:
+    """Write a finished shard as a whole: files staged, the old folder and result dropped, the
+    staged folder renamed into place, and the result file last (it names the files)."""
     result, files = gathered
-    dest = out / shard.key
-    if dest.exists():
-        shutil.rmtree(dest)  # leftovers of an interrupted run of this shard
-    for rel, data in files.items():
-        atomic_write_bytes(dest / rel, data)
+    dest, marker, staging = out / shard.key, out / "shards" / f"{shard.key}.json", _staging(out, shard)
+    if staging.exists():
+        shutil.rmtree(staging)  # left by a run killed while it gathered this shard
+    staging.mkdir(parents=True)
+    try:
+        for rel, data in files.items():
+            atomic_write_bytes(staging / rel, data)
+        marker.unlink(missing_ok=True)  # an older result no longer describes the folder from here on
+        if dest.exists():
+            shutil.rmtree(dest)  # leftovers of an interrupted or older run of this shard
+        if files:
+            os.replace(staging, dest)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
     doc = {"key": shard.key, "task": shard.task, "digest": shard.digest, "params": shard.params,
            "files": sorted(files), "result": result}
-    atomic_write_text(out / "shards" / f"{shard.key}.json", json.dumps(doc, indent=2, allow_nan=True) + "\n")
+    atomic_write_text(marker, json.dumps(doc, indent=2, allow_nan=True) + "\n")
     return result
 
 
@@ -178,20 +258,30 @@ def run(shards: Sequence[Shard], out_dir: str | Path, *, backend: str = "local",
     """Run every unfinished shard; return all results in shard order.
 
     ``progress(done, total, key)`` is called as shards finish (finished ones
-    from an earlier run count at once).
+    from an earlier run count at once). The folder is locked for the run (:func:`locked`).
     """
     if backend not in BACKENDS:
         raise CampaignError(None, "backend", f"unknown backend {backend!r} (allowed: {', '.join(BACKENDS)})")
     if jobs < 1:
         raise CampaignError(None, "jobs", f"must be at least 1, got {jobs}")
     out = Path(out_dir)
-    if fresh and out.exists():
-        for p in [out / "campaign.json", out / "shards", *(out / s.key for s in shards)]:
-            if p.is_dir():
+    with locked(out, "out_dir"):
+        return _run(shards, out, backend=backend, jobs=jobs, address=address, meta=meta or {}, fresh=fresh,
+                    progress=progress)
+
+
+def _run(shards: Sequence[Shard], out: Path, *, backend: str, jobs: int, address: str | None,
+         meta: dict[str, Any], fresh: bool, progress: Callable[[int, int, str], None] | None
+         ) -> list[dict[str, Any]]:
+    if fresh:
+        # results first, so that no result ever names a folder already removed
+        for p in [out / "shards", out / "campaign.json", *(out / s.key for s in shards),
+                  *(_staging(out, s) for s in shards)]:
+            if p.is_dir() and not p.is_symlink():
                 shutil.rmtree(p)
             else:
                 p.unlink(missing_ok=True)
-    _check_folder(out, shards, meta or {})
+    _check_folder(out, shards, meta)
     results: dict[str, dict[str, Any]] = {}
     todo = []
     for s in shards:
@@ -221,7 +311,11 @@ def _dispatch(todo: Sequence[Shard], backend: str, jobs: int, address: str | Non
             yield s, execute(s.task, s.params)
     else:
         ctx = mp.get_context("spawn")  # no forked torch/numba state in the workers
-        with cf.ProcessPoolExecutor(max_workers=min(jobs, len(todo)), mp_context=ctx) as pool:
+        # each worker asks the kernel to kill it when this process dies (even by SIGKILL): a
+        # killed campaign leaves no workers running on. PDEATHSIG follows the thread that
+        # started the worker, which is the thread running this generator for the whole pool.
+        with cf.ProcessPoolExecutor(max_workers=min(jobs, len(todo)), mp_context=ctx,
+                                    initializer=die_with_parent, initargs=(os.getpid(),)) as pool:
             futs = {pool.submit(execute, s.task, s.params): s for s in todo}
             try:
                 for f in cf.as_completed(futs):
