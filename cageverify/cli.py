@@ -293,6 +293,7 @@ def audit(
 
 @app.command()
 def train(
+    ctx: typer.Context,
     config: Annotated[Path, typer.Argument(help="Training config TOML (training/*.toml).")],
     seed: Annotated[int | None, typer.Option(help="Override the config's seed.")] = None,
     out_dir: Annotated[Path | None, typer.Option("--out", "-o", help="Run folder (default runs/<env>__<name>__<seed>__<time>).")] = None,
@@ -322,6 +323,7 @@ def train(
         if resume:
             _fail(InputError(None, "--out", "--resume needs the run folder to continue"))
         out_dir = Path("runs") / f"VehicleFollowing__{cfg.name}__{cfg.seed}__{int(_time.time())}"
+    _hold(ctx, out_dir, "--out")
     with Progress(console=err, transient=True, disable=json_out) as prog:
         task = prog.add_task(f"training {cfg.name}", total=cfg.episodes)
         result = train_main(cfg, out_dir, resume=resume,
@@ -472,6 +474,17 @@ def _policy_refs(refs: list[str], shipped: bool = False) -> list[PolicyRef]:
 T = TypeVar("T")
 
 
+def _hold(ctx: typer.Context, folder: Path, option: str) -> None:
+    """Lock an output folder until the command ends (its context exits the lock, also on an
+    exit code or an error): a second cageverify run into it is one line and exit 2, never a race."""
+    from cageverify.campaign.shards import locked
+
+    try:
+        ctx.with_resource(locked(folder, option))
+    except InputError as e:
+        _fail(e)
+
+
 def _campaign(quiet: bool, run: Callable[[Callable[[int, int, str], None]], T]) -> T:
     """Run a campaign with a progress bar over its shards; bad input is one line and exit 2."""
     from rich.progress import Progress
@@ -490,6 +503,7 @@ def _campaign(quiet: bool, run: Callable[[Callable[[int, int, str], None]], T]) 
 
 @evaluate_app.command("naturalistic")
 def evaluate_naturalistic(
+    ctx: typer.Context,
     policy: PolicyArgs = None,
     shipped: ShippedOpt = False,
     out_dir: Annotated[Path, typer.Option("--out", "-o", help="Campaign folder: shards, traces, table.{md,csv,json}.")]
@@ -510,6 +524,7 @@ def evaluate_naturalistic(
     from cageverify.campaign import naturalistic
 
     _writable_dir(out_dir, "--out")
+    _hold(ctx, out_dir, "--out")
     rows = _campaign(json_out, lambda progress: naturalistic.evaluate(
         _policy_refs(policy or [], shipped), specmod.resolve(spec), out_dir, cage_enabled=cage,
         episodes=episodes, shard_size=shard_size, traces=traces, backend=backend, jobs=jobs, address=address,
@@ -528,6 +543,7 @@ def evaluate_naturalistic(
 
 @evaluate_app.command("ncap")
 def evaluate_ncap(
+    ctx: typer.Context,
     policy: PolicyArgs = None,
     shipped: ShippedOpt = False,
     out_dir: Annotated[Path, typer.Option("--out", "-o", help="Campaign folder: shards, ncap.md, ncap.json.")]
@@ -542,6 +558,7 @@ def evaluate_ncap(
     from cageverify.campaign import ncap
 
     _writable_dir(out_dir, "--out")
+    _hold(ctx, out_dir, "--out")
     doc = _campaign(json_out, lambda progress: ncap.evaluate(
         _policy_refs(policy or [], shipped), specmod.resolve(spec), out_dir, backend=backend, jobs=jobs,
         address=address, fresh=fresh, progress=progress))
@@ -557,6 +574,7 @@ def evaluate_ncap(
 
 @evaluate_app.command("adversarial")
 def evaluate_adversarial(
+    ctx: typer.Context,
     policy: PolicyArgs = None,
     out_dir: Annotated[Path, typer.Option("--out", "-o", help="Campaign folder: shards, saved cases, "
                                           "adversarial.{md,json}, figures.")] = Path("campaigns/adversarial"),
@@ -578,6 +596,7 @@ def evaluate_adversarial(
     from cageverify.campaign import adversarial
 
     _writable_dir(out_dir, "--out")
+    _hold(ctx, out_dir, "--out")
 
     def run(progress: Callable[[int, int, str], None]) -> list[dict[str, Any]]:
         specmod.resolve(spec)
