@@ -20,6 +20,7 @@ from rich.markup import escape
 from rich.table import Table
 
 from cageverify.errors import InputError
+from cageverify.io import load_json, parse_fraction, printable
 
 if TYPE_CHECKING:
     from cageverify.campaign.policies import PolicyRef
@@ -38,7 +39,7 @@ _VERDICT_STYLE = {"proved": "green", "refuted": "bold red", "unknown": "yellow",
 
 def _printable(text: str) -> str:
     """One line, whatever the input held: control characters are shown escaped."""
-    return "".join(c if c.isprintable() else repr(c)[1:-1] for c in text)
+    return printable(text)
 
 
 def _fail(e: InputError) -> NoReturn:
@@ -54,6 +55,16 @@ def _writable_dir(path: Path | None, option: str) -> None:
         path.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         _fail(InputError(path, option, f"cannot use as an output folder: {e.strerror or e}"))
+
+
+
+def _finite(value: float | None) -> float | None:
+    """A float option's callback: NaN is refused (a range check alone lets it through)."""
+    import math
+
+    if value is not None and not math.isfinite(value):
+        raise typer.BadParameter(f"{value} is not a finite number")
+    return value
 
 
 EvidenceOpt = Annotated[Path | None, typer.Option("--evidence", metavar="DIR", help="Also write this run's "
@@ -77,8 +88,8 @@ def _main(verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Log pro
 #: z3's work budget decides verdicts (cageverify.prover.engine); --timeout is only the outer guard
 RlimitOpt = Annotated[int, typer.Option("--rlimit", metavar="N", min=1, help="z3's work budget per query, in "
                                         "resource units: an unknown it gives is the same on any machine.")]
-GuardOpt = Annotated[float, typer.Option("--timeout", metavar="S", min=0.1, help="Outer wall-clock guard per "
-                                         "query, in seconds; an answer it cuts short is unknown and marked "
+GuardOpt = Annotated[float, typer.Option("--timeout", metavar="S", min=0.1, max=1e6, callback=_finite,
+                                         help="Outer wall-clock guard per query, in seconds; an answer it cuts short is unknown and marked "
                                          "not reproducible.")]
 _RLIMIT, _GUARD_S = 32_000_000, 600.0  # = prover.engine.DEFAULT_RLIMIT, DEFAULT_GUARD_S (z3 loads lazily)
 
@@ -353,9 +364,16 @@ def plot_training_cmd(
 
     groups: dict[str, list[Path]] = {}
     for r in runs:
+        if not r.is_dir():
+            _fail(InputError(r, None, "not a training run folder (expected a folder with config.json and "
+                                      "metrics.jsonl)"))
         try:
-            cfg = json.loads((r / "config.json").read_text())
+            cfg = load_json(r / "config.json", max_bytes=2**20)
+            if not isinstance(cfg, dict):
+                raise InputError(r / "config.json", None, f"expected a JSON object, got {type(cfg).__name__}")
             read_metrics(r)
+        except InputError as e:
+            _fail(e)
         except (OSError, ValueError) as e:
             _fail(InputError(r, None, f"not a training run folder ({e})"))
         groups.setdefault(str(cfg.get("name", r.name)), []).append(r)
@@ -691,7 +709,8 @@ def envelope(
                                            "decel=6 (a point; host speed [m/s], headway [s], closing speed "
                                            "[m/s], friction, lead's maximum deceleration [m/s^2]); gap=3 [m] "
                                            "instead of th= for a host at rest (v=0).")] = None,
-    horizon: Annotated[float, typer.Option(help="Horizon [s] (at 25 Hz).", min=0.04)] = 10.0,
+    horizon: Annotated[float, typer.Option(help="Horizon [s] (at 25 Hz).", min=0.04, max=3600.0,
+                                           callback=_finite)] = 10.0,
     z3_rlimit: Annotated[int | None, typer.Option("--z3-rlimit", help="z3 work budget per query, in resource "
                                                   "units (default: 150000 for --at, 15000 per grid cell).",
                                                   min=1)] = None,
@@ -701,7 +720,8 @@ def envelope(
                                                       min=0)] = None,
     guard: Annotated[float | None, typer.Option("--guard", help="Outer wall-clock guard per query, in seconds (default: "
                                                 "none). A verdict it cuts short is unknown and flagged not "
-                                                "reproducible.", min=0.01)] = None,
+                                                "reproducible.", min=0.01, max=1e6,
+                                                callback=_finite)] = None,
     jobs: JobsOpt = 2,
     cache: Annotated[bool, typer.Option("--cache/--no-cache", help="Reuse a cached grid result.")] = True,
     standstill: Annotated[bool, typer.Option("--standstill/--no-standstill", help="After the grid, ask per friction "
@@ -792,10 +812,7 @@ def _keyvals(text: str, option: str, keys: tuple[str, ...]) -> dict[str, Fractio
         k = k.strip()
         if not sep or k not in keys:
             raise InputError(None, option, f"expected {','.join(f'{x}=...' for x in keys)}, got {part.strip()!r}")
-        try:
-            out[k] = Fraction(v.strip())
-        except (ValueError, ZeroDivisionError):
-            raise InputError(None, f"{option} {k}", f"{v.strip()!r} is not a number") from None
+        out[k] = parse_fraction(v, None, f"{option} {k}")
     missing = [k for k in keys if k not in out]
     if missing:
         raise InputError(None, option, f"missing {', '.join(missing)}")
@@ -808,8 +825,10 @@ def rss(
     friction: Annotated[str, typer.Option(help="Friction values, comma-separated (default the paper's range "
                                           "0.4, 0.5, ..., 1.0).")] = "0.4,0.5,0.6,0.7,0.8,0.9,1.0",
     v_host_min: Annotated[float, typer.Option(help="Lowest host speed of the domain [m/s] (a stopped host has "
-                                              "TH = inf: see the README).", min=0)] = 0.0,
-    v_max: Annotated[float, typer.Option(help="Highest host and lead speed of the domain [m/s].", min=0)] = 40.0,
+                                              "TH = inf: see the README).", min=0, max=1000,
+                                              callback=_finite)] = 0.0,
+    v_max: Annotated[float, typer.Option(help="Highest host and lead speed of the domain [m/s].", min=0,
+                                                           max=1000, callback=_finite)] = 40.0,
     json_out: Annotated[bool, typer.Option("--json", help="Print the checks as JSON.")] = False,
     rlimit: RlimitOpt = _RLIMIT,
     timeout: GuardOpt = _GUARD_S,
@@ -823,7 +842,7 @@ def rss(
 
     try:
         cages = specmod.resolve(spec)
-        mus = [m.strip() for m in friction.split(",") if m.strip()]
+        mus = [parse_fraction(m, None, "--friction") for m in friction.split(",") if m.strip()]
         domain = rssmod.SpeedDomain(v_host_min_mps=Fraction(str(v_host_min)), v_host_max_mps=Fraction(str(v_max)),
                                     v_lead_max_mps=Fraction(str(v_max)))
         sweep = rssmod.cage_vs_rss_sweep(cages, mus, domain=domain, rlimit=rlimit, guard_s=timeout)
@@ -867,7 +886,10 @@ def repair(
     try:
         cages = specmod.resolve(spec)
         req = repmod.RssRequirement(RssParams()) if with_rss else None
-        res = repmod.repair(cages, rss=req, knot_step=knot_step, out=output, rlimit=rlimit, guard_s=timeout)
+        step = parse_fraction(knot_step, None, "--knot-step")
+        if not Fraction(1, 1000) <= step <= 3:  # finer knots than 1 ms only cost time; 3 s spans the TH range
+            raise InputError(None, "--knot-step", f"must be between 1/1000 and 3 s, got {knot_step.strip()}")
+        res = repmod.repair(cages, rss=req, knot_step=step, out=output, rlimit=rlimit, guard_s=timeout)
     except InputError as e:
         _fail(e)
     except repmod.SolverError as e:
@@ -918,8 +940,37 @@ def _mount_report() -> None:
 _mount_report()
 
 
-def main() -> None:
-    app()
+def main(argv: list[str] | None = None) -> None:
+    """The console script: every way out is an exit code and at most one line on stderr.
+
+    A usage error (unknown option, a value of the wrong type) is one line and exit 2; an
+    exception no command turned into a finding is a bug in cageverify, shown as one line
+    and exit 3 (``CAGEVERIFY_DEBUG=1`` shows its traceback)."""
+    import os
+
+    try:
+        code = app(args=argv, standalone_mode=False)
+    except typer.TyperException as e:  # typer's own click: usage errors, bad parameters
+        message = e.format_message()
+        ctx = getattr(e, "ctx", None)
+        if not message and ctx is not None:  # no arguments at all: the help, as click shows it
+            out.print(ctx.get_help(), highlight=False, markup=False, emoji=False)
+            sys.exit(2)
+        where = f"{ctx.command_path}: " if ctx is not None else ""
+        err.print(f"error: {_printable(where + message)}", highlight=False, soft_wrap=True, markup=False,
+                  emoji=False)
+        sys.exit(e.exit_code if e.exit_code in (1, 2, 3) else 2)
+    except (typer.Abort, KeyboardInterrupt):
+        err.print("interrupted", highlight=False, markup=False)
+        sys.exit(130)
+    except Exception as e:  # the last line of defence: never a traceback
+        if os.environ.get("CAGEVERIFY_DEBUG"):
+            raise
+        err.print(f"internal error: {_printable(type(e).__name__ + ': ' + str(e))[:500]} (a bug in cageverify: "
+                  "rerun with CAGEVERIFY_DEBUG=1 for the traceback)", highlight=False, soft_wrap=True,
+                  markup=False, emoji=False)
+        sys.exit(3)
+    sys.exit(code if isinstance(code, int) else 0)
 
 
 if __name__ == "__main__":

@@ -375,7 +375,11 @@ def die_with_parent(parent_pid: int | None = None) -> None:
     """In a worker process: ask Linux to kill it when its parent dies (even by SIGKILL), so no
     worker outlives the command that started it. ``parent_pid`` (``os.getpid()`` of the parent,
     passed to the worker's initializer) closes the race of a parent that died before the
-    request took hold. A no-op where prctl is not available."""
+    request took hold. A no-op where prctl is not available.
+
+    Linux sends the signal when the *thread* that forked the worker exits, so start pools
+    from the main thread (as cageverify does); with the ``forkserver`` start method the
+    parent is the server, so pass ``parent_pid=None`` there."""
     try:
         import ctypes
         import signal

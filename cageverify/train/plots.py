@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
 
+from cageverify.errors import InputError
+from cageverify.io import loads_json, read_text
 from cageverify.ops import NumpyOps
 from cageverify.plot import save_figure
 from cageverify.sim.dynamics import VehicleParams
@@ -47,9 +48,25 @@ def plot_reward(out: str | Path, reward: RewardParams | None = None) -> Path:
     return save_figure(fig, out)
 
 
+#: a metrics log of the paper's 5,000 episodes is about 2 MB
+MAX_METRICS_BYTES = 256 * 2**20
+
+
 def read_metrics(run: str | Path) -> list[dict[str, object]]:
+    """The per-episode rows of a run's ``metrics.jsonl`` (untrusted: each line one JSON object)."""
     path = Path(run) / "metrics.jsonl"
-    return [json.loads(line) for line in path.read_text(encoding="utf-8").splitlines() if line.strip()]
+    rows = []
+    for i, line in enumerate(read_text(path, max_bytes=MAX_METRICS_BYTES).splitlines()):
+        if not line.strip():
+            continue
+        try:
+            row = loads_json(line, path, allow_nan=True)
+        except InputError as e:
+            raise InputError(path, f"line {i + 1}", e.problem) from None
+        if not isinstance(row, dict):
+            raise InputError(path, f"line {i + 1}", f"expected a JSON object, got {type(row).__name__}")
+        rows.append(row)
+    return rows
 
 
 def moving_average(x: np.ndarray, window: int) -> np.ndarray:
