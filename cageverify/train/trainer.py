@@ -12,6 +12,14 @@ restarts from the last one, and because every random stream (episode seeds,
 exploration noise, replay sampling, torch) is saved with it, a resumed run
 gives exactly the result of an uninterrupted one with the same seed.
 
+A checkpoint is someone else's file as much as a config is: it holds only tensors,
+dicts, lists, strings and numbers, and is loaded with ``torch.load(weights_only=True)``,
+so a pickle that would run code is refused, never run. Its size is bounded by what the
+config's replay memory can hold (:func:`checkpoint_max_bytes`), and every part of it is
+checked against the config (keys, shapes, element types, counters) before it is used:
+anything else is an :class:`~cageverify.errors.InputError` naming the checkpoint and
+the field.
+
 Metrics (one JSON line per episode, CleanRL-style namespaces):
 ``charts/episode_return``, ``charts/episode_length``, ``charts/collision``,
 ``cage/interventions``, ``cage/breaches``, ``charts/noise_scale``,
@@ -23,6 +31,8 @@ from __future__ import annotations
 import io
 import json
 import logging
+import math
+import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -33,7 +43,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from cageverify.io import atomic_write_bytes, atomic_write_text
+from cageverify.errors import InputError
+from cageverify.io import atomic_write_bytes, atomic_write_text, read_bytes, read_text
 from cageverify.sim.loop import RewardParams
 from cageverify.sim.vector import SimConfig, VectorFollowing
 from cageverify.spec import resolve as resolve_spec
@@ -46,6 +57,8 @@ log = logging.getLogger(__name__)
 
 CHECKPOINT = "checkpoint.pt"
 METRICS = "metrics.jsonl"
+#: the most a metrics file read on resume may hold (one line of about 400 bytes per episode)
+METRICS_MAX_BYTES = 256 * 2**20
 
 
 @dataclass(frozen=True)
@@ -138,20 +151,167 @@ class Learner:
                          "wall_s": self.wall_s},
         }
 
-    def load_state(self, st: dict[str, Any]) -> None:
-        for name in ("actor", "critic", "actor_t", "critic_t", "opt_a", "opt_c"):
-            getattr(self, name).load_state_dict(st[name])
-        self.replay.load_state({k: v.numpy() for k, v in st["replay"].items()})
-        self.noise_rng.bit_generator.state = st["noise_rng"]
-        self.sample_rng.bit_generator.state = st["sample_rng"]
-        torch.set_rng_state(st["torch_rng"])
-        for k, v in st["counters"].items():
-            setattr(self, k, v)
+    def max_checkpoint_bytes(self) -> int:
+        """The most bytes a checkpoint of this config may take: twice what its replay memory,
+        networks, target networks and Adam moments hold, plus 16 MiB of framing (the default
+        config's checkpoint is about 50 MiB; the bound is then about 120 MiB)."""
+        replay = sum(int(a.nbytes) for a in self.replay.state().values())
+        params = sum(p.numel() * p.element_size() for net in (self.actor, self.critic) for p in net.parameters())
+        return 2 * (replay + 4 * params) + 16 * 2**20
+
+    def load_state(self, st: object, source: str | Path = CHECKPOINT) -> None:
+        """Restore a checkpoint's state, every part checked against this config first: a
+        problem is an InputError naming ``source`` and the field."""
+        st = _fields(st, source, "", _STATE_KEYS)
+        config = st["config"]
+        if not isinstance(config, dict):
+            raise InputError(source, "config", f"must be a table of the run's config, not {type(config).__name__}")
+        mine = self.cfg.to_json()
+        for key in _SHAPING:
+            if config.get(key) != mine[key]:
+                raise InputError(source, f"config.{key}", f"the checkpoint was written with {key} = "
+                                 f"{config.get(key)!r}, the config has {mine[key]!r}: not a checkpoint of this run")
+        for name in ("actor", "critic", "actor_t", "critic_t"):
+            sd = st[name]
+            if not isinstance(sd, dict) or not all(isinstance(k, str) and isinstance(v, torch.Tensor)
+                                                   for k, v in sd.items()):
+                raise InputError(source, name, "must be a state dict of named tensors")
+            try:
+                getattr(self, name).load_state_dict(sd)
+            except (RuntimeError, ValueError, TypeError, KeyError) as e:
+                raise InputError(source, name, f"does not fit the config's network ({_first_line(e)})") from None
+        for name, net in (("opt_a", self.actor), ("opt_c", self.critic)):
+            self._load_optimiser(name, net, st[name], source)
+        self._load_replay(st["replay"], source)
+        for name in ("noise_rng", "sample_rng"):
+            rng: np.random.Generator = getattr(self, name)
+            v = st[name]
+            if not isinstance(v, dict) or v.get("bit_generator") != type(rng.bit_generator).__name__:
+                raise InputError(source, name, f"must be the state of a {type(rng.bit_generator).__name__} "
+                                 "bit generator")
+            try:
+                rng.bit_generator.state = v
+            except (TypeError, ValueError, KeyError, OverflowError) as e:
+                raise InputError(source, name, f"not a bit generator state ({_first_line(e)})") from None
+        t = st["torch_rng"]
+        now = torch.get_rng_state()
+        if not isinstance(t, torch.Tensor) or t.dtype != now.dtype or t.shape != now.shape:
+            raise InputError(source, "torch_rng", f"must be a {now.dtype} tensor of shape {list(now.shape)}")
+        try:
+            torch.set_rng_state(t)
+        except RuntimeError as e:
+            raise InputError(source, "torch_rng", f"not a torch generator state ({_first_line(e)})") from None
+        counters = _fields(st["counters"], source, "counters", {*_COUNTERS, "wall_s"})
+        for key in _COUNTERS:
+            v = counters[key]
+            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+                raise InputError(source, f"counters.{key}", f"must be a non-negative integer, not {v!r}")
+        wall = counters["wall_s"]
+        if isinstance(wall, bool) or not isinstance(wall, int | float) or not math.isfinite(wall) or wall < 0:
+            raise InputError(source, "counters.wall_s", f"must be a non-negative number of seconds, not {wall!r}")
+        for key in _COUNTERS:
+            setattr(self, key, counters[key])
+        self.wall_s = float(wall)
+
+    def _load_optimiser(self, name: str, net: nn.Module, sd: object, source: str | Path) -> None:
+        opt: torch.optim.Optimizer = getattr(self, name)
+        if not isinstance(sd, dict):
+            raise InputError(source, name, "must be an optimiser state dict")
+        try:
+            opt.load_state_dict(sd)
+        except (RuntimeError, ValueError, TypeError, KeyError, IndexError) as e:
+            raise InputError(source, name, f"does not fit the config's optimiser ({_first_line(e)})") from None
+        # load_state_dict casts the moments but never checks their shapes: a wrong one would
+        # fail only at the first update, as a traceback
+        for i, p in enumerate(net.parameters()):
+            for key, v in opt.state.get(p, {}).items():
+                if key == "step":
+                    ok = (isinstance(v, torch.Tensor) and v.numel() == 1) or isinstance(v, int | float)
+                else:
+                    ok = isinstance(v, torch.Tensor) and v.shape == p.shape
+                if not ok:
+                    raise InputError(source, f"{name}.state[{i}].{key}", "does not fit the parameter "
+                                     f"of shape {list(p.shape)}")
+
+    def _load_replay(self, replay: object, source: str | Path) -> None:
+        mine = self.replay.state()
+        got = _fields(replay, source, "replay", set(mine))
+        arrays: dict[str, np.ndarray] = {}
+        for key, want in mine.items():
+            v = got[key]
+            if not isinstance(v, torch.Tensor):
+                raise InputError(source, f"replay.{key}", f"must be a tensor, not {type(v).__name__}")
+            a = v.detach().cpu().numpy()
+            if a.shape != want.shape or a.dtype != want.dtype:
+                raise InputError(source, f"replay.{key}", f"is {a.dtype} of shape {list(a.shape)}, the config's "
+                                 f"replay memory is {want.dtype} of shape {list(want.shape)}")
+            arrays[key] = a
+        cap = self.replay.cap
+        for key, top in (("head", cap - 1), ("count", cap)):
+            if arrays[key].size and (arrays[key].min() < 0 or arrays[key].max() > top):
+                raise InputError(source, f"replay.{key}", f"must lie in [0, {top}]")
+        self.replay.load_state(arrays)
 
     def save(self, out_dir: Path) -> None:
         buf = io.BytesIO()
         torch.save(self.state(), buf)
         atomic_write_bytes(out_dir / CHECKPOINT, buf.getvalue())
+
+    def resume(self, path: Path) -> None:
+        """Restore the checkpoint at ``path`` (see :func:`load_checkpoint`)."""
+        self.load_state(load_checkpoint(path, max_bytes=self.max_checkpoint_bytes()), path)
+
+
+#: what a checkpoint holds (Learner.state)
+_STATE_KEYS = {"config", "actor", "critic", "actor_t", "critic_t", "opt_a", "opt_c", "replay", "noise_rng",
+               "sample_rng", "torch_rng", "counters"}
+_COUNTERS = ("round", "env_steps", "updates", "episodes_logged", "collisions")
+#: the config fields that shape a checkpoint's tensors
+_SHAPING = ("architecture", "hidden", "lstm_units", "num_envs", "replay_size", "seq_len")
+
+
+def _first_line(e: BaseException) -> str:
+    lines = [line.strip() for line in str(e).splitlines() if line.strip()]
+    text = lines[0] if lines else type(e).__name__
+    return text if len(text) <= 200 else f"{text[:200]}..."
+
+
+def _fields(value: object, source: str | Path, name: str, keys: set[str]) -> dict[str, Any]:
+    """``value`` as a dict holding exactly ``keys``; else an InputError naming the first problem."""
+    where = f"{name}." if name else ""
+    if not isinstance(value, dict):
+        raise InputError(source, name or None, f"must be a dict, not {type(value).__name__}")
+    missing = sorted(keys - value.keys(), key=str)
+    if missing:
+        raise InputError(source, f"{where}{missing[0]}", "missing")
+    unknown = sorted(str(k) for k in value.keys() - keys)
+    if unknown:
+        raise InputError(source, f"{where}{unknown[0][:80]}", f"unknown key (expected: {', '.join(sorted(keys))})")
+    return value
+
+
+def load_checkpoint(path: str | Path, *, max_bytes: int) -> object:
+    """A checkpoint's contents, read without running any code it might carry: at most
+    ``max_bytes`` of a regular file, unpickled by ``torch.load(weights_only=True)``, which
+    rebuilds only tensors, containers, strings and numbers. A pickle that names anything
+    else (a ``__reduce__`` calling ``os.system``, say) is refused, unrun."""
+    import pickle
+    import warnings
+
+    p = Path(path)
+    data = read_bytes(p, None, max_bytes=max_bytes)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # torch warns about pickle protocols on the way to refusing
+            return torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as e:
+        named = next((line.split("GLOBAL", 1)[1].split()[0] for line in str(e).splitlines() if "GLOBAL " in line),
+                     None)
+        why = f"its pickle names {named}, which could run code" if named else \
+            "its pickle holds more than tensors, containers, strings and numbers"
+        raise InputError(p, None, f"not a weights-only checkpoint ({why}): refused, nothing in it was run") from None
+    except Exception as e:  # torch's zip reader: RuntimeError; a truncated pickle: EOFError, ValueError ...
+        raise InputError(p, None, f"not a PyTorch checkpoint ({_first_line(e)})") from None
 
 
 def _env(cfg: TrainConfig) -> VectorFollowing:
@@ -167,8 +327,8 @@ def main(cfg: TrainConfig, out_dir: str | Path, *, resume: bool = False,
     out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(1)  # small networks: threads cost more than they give, and results stay exact
     learner = Learner(cfg)
-    if resume and (out / CHECKPOINT).is_file():
-        learner.load_state(torch.load(out / CHECKPOINT, weights_only=False))
+    if resume and os.path.lexists(out / CHECKPOINT):  # a FIFO or a dangling link there is refused, not skipped
+        learner.resume(out / CHECKPOINT)
         _truncate_metrics(out / METRICS, learner.episodes_logged)
         log.info("resumed %s at round %d", out, learner.round)
     elif (out / METRICS).exists():
@@ -243,7 +403,7 @@ def main(cfg: TrainConfig, out_dir: str | Path, *, resume: bool = False,
 
 def _truncate_metrics(path: Path, lines: int) -> None:
     """Drop metric lines written after the checkpoint a resume starts from."""
-    if not path.is_file():
+    if not os.path.lexists(path):
         return
-    kept = path.read_text(encoding="utf-8").splitlines(keepends=True)[:lines]
+    kept = read_text(path, None, max_bytes=METRICS_MAX_BYTES).splitlines(keepends=True)[:lines]
     atomic_write_text(path, "".join(kept))
