@@ -180,10 +180,14 @@ evidence = ["EV-b"]
 
 def put(root: Path, rid: str, verdict: str, exits: int | None = None) -> ev.Evidence:
     """A record of kind tests about f.txt, whose recheck command exits with ``exits``
-    (default: the code of its verdict)."""
+    (default: the code of its verdict): ``cageverify record`` of a script of the root
+    (the re-run writes its record into scratch/, so the one in ev/ stays as it is)."""
     code = {"pass": 0, "fail": 1, "inconclusive": 3}[verdict] if exits is None else exits
     (root / "f.txt").write_text("f\n")
-    rec = ev.make(id=rid, kind="tests", command=py(f"raise SystemExit({code})"), verdict=verdict, root=root,
+    (root / f"exit{code}.py").write_text(f"raise SystemExit({code})\n")
+    command = ["cageverify", "record", "--id", rid, "--kind", "tests", "--evidence", "scratch", "--",
+               "python", f"exit{code}.py"]
+    rec = ev.make(id=rid, kind="tests", command=command, verdict=verdict, root=root,
                   about={"f": "f.txt"}, packages=(), code=CODE)
     ev.write_to(root / "ev", rec)
     return rec
@@ -226,9 +230,9 @@ def test_check_fails_on_a_failed_record_and_strict_on_a_missing_one(root: Path) 
 
 
 @pytest.mark.parametrize(("setup", "args", "start"), [
-    ("badcase", [], "error: case.toml: not TOML"),
-    ("nocase", [], "error: case.toml: no such safety-case file"),
-    ("evfile", [], "error: ev: not a folder"),
+    ("badcase", [], "error: case.toml: not valid TOML"),
+    ("nocase", [], "error: case.toml: no such file"),
+    ("evfile", [], "error: ev: --evidence: not a folder"),
     ("ok", ["--root", "nowhere"], "error: nowhere: --root: not a folder"),
 ])
 @pytest.mark.parametrize("command", ["check", "build"])
@@ -268,6 +272,7 @@ def test_build_writes_the_pdf_and_reports_pages_digest_and_failures(root: Path) 
 
 def test_build_refuses_outputs_it_cannot_write(root: Path) -> None:
     case(root)
+    put(root, "EV-a", "pass")
     res = invoke("report", "build", "--case", "case.toml", "--evidence", "ev", "-o", "case.txt")
     assert res.exit_code == 2 and err_lines(res) == ["error: case.txt: --output: must end in .pdf"]
     (root / "afile").write_text("")

@@ -8,24 +8,34 @@ Mounted by :mod:`cageverify.cli`::
 * ``report build``: check the case against the evidence and write the PDF;
 * ``report check``: the same without rendering;
 * ``report recheck``: re-run every record's recheck command, say which no longer hold;
+  only cageverify's own evidence-writing commands run (:func:`cageverify.evidence.check_recheck`),
+  each in its own process group under ``--time-limit`` (:func:`run_limited`);
 * ``record --id ID --kind KIND [--about ROLE=PATH ...] [--artefact PATH ...] -- CMD ARGS...``:
   run any command and record its outcome by its exit code (0 pass, 1 fail,
   anything else inconclusive), for the suites that have no command of their own
   (property tests, the mutation script, the backend tests).
 
 Exit codes: 0 all good, 1 failures (or a record that no longer holds, or a
-recorded command that failed), 2 bad input, 3 a recorded command that was
-inconclusive, or an internal error of cageverify (a PDF that could not be made:
-one line, never a traceback).
+recorded command that failed), 2 bad input (an evidence folder that is missing or
+holds no records, a record whose recheck command is not one cageverify runs), 3 a
+recorded command that was inconclusive, a re-run cut short by the time limit, or
+an internal error of cageverify (a PDF that could not be made: one line, never a
+traceback).
 """
 
 from __future__ import annotations
 
+import contextlib
+import functools
 import json
+import math
+import os
+import signal
 import subprocess
 import sys
 import time
 from collections import Counter
+from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
 from typing import Annotated, Any, NoReturn
@@ -35,6 +45,7 @@ import typer
 from cageverify import evidence as ev
 from cageverify import records
 from cageverify.errors import InputError
+from cageverify.io import die_with_parent, load_json, printable
 
 report_app = typer.Typer(no_args_is_help=False, add_completion=False, pretty_exceptions_enable=False,
                          help="The safety case: weigh the GSN argument against the evidence records, "
@@ -53,7 +64,7 @@ DEFAULT_PDF = Path("reports/safety_case.pdf")
 
 def _printable(text: str) -> str:
     """One line, whatever the input held: control characters are shown escaped."""
-    return "".join(c if c.isprintable() else repr(c)[1:-1] for c in text)
+    return printable(text)
 
 
 def _fail(e: InputError) -> NoReturn:
@@ -82,6 +93,19 @@ def _root_dir(root: Path) -> Path:
     if not root.is_dir():
         _fail(InputError(root, "--root", "not a folder"))
     return root
+
+
+def _evidence_dir(evidence: Path) -> Path:
+    """The evidence folder, if it is one and holds a record: a missing, empty or mistyped
+    folder is bad input (exit 2), never "0 of 0 records hold"."""
+    try:
+        if not evidence.is_dir():
+            raise InputError(evidence, "--evidence", "not a folder" if os.path.lexists(evidence) else "no such folder")
+        if not any(p.is_file() for p in evidence.glob("*.json")):
+            raise InputError(evidence, "--evidence", "holds no evidence records (*.json)")
+    except OSError as e:
+        raise InputError(evidence, "--evidence", f"cannot read: {e.strerror or e}") from None
+    return evidence
 
 
 def _summary(res: Any) -> dict[str, Any]:
@@ -134,6 +158,7 @@ def check_cmd(case: CaseOpt = DEFAULT_CASE, evidence: EvidenceOpt = DEFAULT_EVID
 
     root = _root_dir(root)
     try:
+        _evidence_dir(evidence)
         res = report.check(case, evidence, root, strict=strict)
         if ids:
             unknown = [i for i in ids if i not in res.evidence]
@@ -165,6 +190,7 @@ def build_cmd(case: CaseOpt = DEFAULT_CASE, evidence: EvidenceOpt = DEFAULT_EVID
         _fail(InputError(output, "--output", "must end in .pdf"))
     root = _root_dir(root)
     try:
+        _evidence_dir(evidence)
         res = report.build(case, evidence, output, root, strict=strict)
         doc = {"pdf": str(res.path), "pages": res.pages, "figures": res.figures, **_summary(res)}
     except InputError as e:
@@ -181,35 +207,122 @@ def build_cmd(case: CaseOpt = DEFAULT_CASE, evidence: EvidenceOpt = DEFAULT_EVID
     raise typer.Exit(0 if res.ok else 1)
 
 
+#: how long one record's re-run may take by default [s]; the slowest committed record
+#: (the mutation script) takes about 10 minutes
+RECHECK_TIME_LIMIT_S = 3600.0
+
+
+def recheck_argv(argv: Sequence[str]) -> list[str]:
+    """The process a (checked) recheck command starts: the cageverify of the running Python,
+    ``python -P -m cageverify.cli ARGS`` (``-P``: no module of the folder it runs in
+    shadows cageverify's own; no program is looked up on PATH)."""
+    return [sys.executable, "-P", "-m", "cageverify.cli", *argv[1:]]
+
+
+def run_limited(argv: Sequence[str], cwd: Path, time_limit_s: float) -> int | None:
+    """Run a checked recheck command in ``cwd``, in a process group of its own, with no
+    shell and no input; its exit code, or None when ``time_limit_s`` cut it short. On the
+    time limit, an interrupt or any other way out, and after it exits, the whole group is
+    killed, so nothing it started outlives the re-check."""
+    proc = subprocess.Popen(recheck_argv(argv), cwd=cwd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, start_new_session=True,
+                            preexec_fn=functools.partial(die_with_parent, os.getpid()))
+    try:
+        return proc.wait(timeout=time_limit_s)
+    except subprocess.TimeoutExpired:
+        return None
+    finally:
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+
+
+def _recheck(evidence: Path, root: Path, ids: list[str] | None, time_limit_s: float
+             ) -> tuple[list[Any], set[str]]:
+    """Check every chosen record's command first (one that cageverify does not run stops
+    everything, before anything ran), then re-run them one by one; the outcomes, and the
+    ids of the records the time limit cut short."""
+    from cageverify import report
+    from cageverify.report import builder
+
+    d = _evidence_dir(evidence)
+    recs, corrupt = builder.load_records(d)
+    chosen = list(dict.fromkeys(ids)) if ids else sorted({*recs, *corrupt})
+    unknown = [i for i in chosen if i not in recs and i not in corrupt]
+    if unknown:
+        raise InputError(d, None, f"no evidence record {unknown[0]}")
+    for rid in chosen:
+        rec = recs.get(rid)
+        if rec is not None and rec.recheck and rec.reproducible:
+            ev.check_recheck(rec.recheck, ev.record_path(d, rid), root=root, evidence_dir=d)
+    outcomes: list[Any] = []
+    cut: set[str] = set()
+    for rid in chosen:
+        def run(argv: Sequence[str], cwd: Path, rid: str = rid) -> int:
+            # checked again as it is about to run: an earlier re-run may have rewritten the record
+            ev.check_recheck(argv, ev.record_path(d, rid), root=root, evidence_dir=d)
+            rc = run_limited(argv, cwd, time_limit_s)
+            if rc is None:
+                cut.add(rid)
+                return -int(signal.SIGKILL)
+            return rc
+
+        for o in report.recheck(d, root, run=run, ids=[rid]):
+            if o.id in cut:
+                o = report.RecheckOutcome(o.id, False, None, (f"cut short by the time limit of {time_limit_s:g} s "
+                                                              "(the re-run and all it started were killed)",))
+            outcomes.append(o)
+    return outcomes, cut
+
+
 @report_app.command("recheck")
 def recheck_cmd(evidence: EvidenceOpt = DEFAULT_EVIDENCE, root: RootOpt = Path("."),
                 ids: Annotated[list[str] | None, typer.Option("--id", help="Re-check only this record "
                                                               "(repeatable).")] = None,
+                time_limit: Annotated[float, typer.Option("--time-limit", metavar="S", help="Seconds one "
+                                                          "record's re-run may take; one cut short is not "
+                                                          "re-checked (exit 3).")] = RECHECK_TIME_LIMIT_S,
                 json_out: JsonOpt = False) -> None:
-    """Re-run every record's recheck command; say which records no longer hold."""
-    from cageverify import report
+    """Re-run every record's recheck command; say which records no longer hold.
 
+    A record may come from someone else, so only cageverify's own commands that write
+    evidence run (`cageverify prove|check-ledger|audit|train|envelope|rss|repair|record|
+    evaluate naturalistic|adversarial|ncap`, as this Python's `-m cageverify.cli`, no
+    shell, every path inside --root; `record` re-runs only the checkout's
+    `python -m pytest PATH...` or `python SCRIPT.py`). A record naming anything else is
+    "not a cageverify command: refused to run": exit 2 before anything runs. Each re-run
+    runs in its own process group, killed whole at --time-limit. Exit 0 every record
+    holds, 1 one no longer holds, 3 one was cut short (not re-checked), 2 bad input
+    (a missing or empty evidence folder, an unknown --id, a refused command)."""
     root = _root_dir(root)
+    if not (math.isfinite(time_limit) and 0 < time_limit <= 1e7):
+        _fail(InputError(None, "--time-limit", f"must be a number of seconds in (0, 1e7], got {time_limit}"))
     try:
-        outcomes = report.recheck(evidence, root, ids=ids or None)
+        outcomes, cut = _recheck(evidence, root, ids, time_limit)
     except InputError as e:
         _fail(e)
     except Exception as e:  # a bug of cageverify: exit 3, one line
         _internal(e)
     if json_out:
-        typer.echo(json.dumps([{"id": o.id, "holds": o.holds, "returncode": o.returncode,
-                                "reasons": list(o.reasons), "notes": list(o.notes)} for o in outcomes], indent=2))
+        typer.echo(json.dumps([{"id": o.id, "holds": o.holds, "rechecked": o.id not in cut,
+                                "returncode": o.returncode, "reasons": list(o.reasons), "notes": list(o.notes)}
+                               for o in outcomes], indent=2))
     else:
         for o in outcomes:
             if o.holds:
                 typer.echo(f"{o.id}: holds (exit {o.returncode})")
+            elif o.id in cut:
+                typer.echo(f"{o.id}: NOT RE-CHECKED: {_printable('; '.join(o.reasons))}")
             else:
                 typer.echo(f"{o.id}: NO LONGER HOLDS: {_printable('; '.join(o.reasons))}")
             for n in o.notes:
                 typer.echo(f"  note: {_printable(n)}")
         bad = sum(not o.holds for o in outcomes)
-        typer.echo(f"{len(outcomes) - bad} of {len(outcomes)} records hold")
-    raise typer.Exit(1 if any(not o.holds for o in outcomes) else 0)
+        typer.echo(f"{len(outcomes) - bad} of {len(outcomes)} records hold"
+                   + (f", {len(cut)} not re-checked (time limit {time_limit:g} s)" if cut else ""))
+    if any(not o.holds and o.id not in cut for o in outcomes):
+        raise typer.Exit(1)
+    raise typer.Exit(3 if cut else 0)
 
 
 @report_app.callback(invoke_without_command=True)
@@ -258,12 +371,12 @@ def _program(argv: list[str]) -> list[str]:
 
 
 def _figures_file(path: Path) -> dict[str, object]:
+    if not os.path.lexists(path):
+        raise InputError(path, "--figures", "the command did not write it")
     try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise InputError(path, "--figures", "the command did not write it") from None
-    except (OSError, ValueError) as e:
-        raise InputError(path, "--figures", f"not a readable JSON file ({e})") from None
+        doc = load_json(path)
+    except InputError as e:
+        raise InputError(path, "--figures", f"not a readable JSON file ({e.problem})") from None
     if not isinstance(doc, dict):
         raise InputError(path, "--figures", "must hold a JSON object of figures")
     bad = next((k for k, v in doc.items() if not isinstance(v, str | int | float | bool)), None)
