@@ -16,6 +16,7 @@ Card
     name = "acc_linear"                # optional, free text
     description = "..."                # optional, free text
     model = "acc_linear.onnx"          # required; relative to this card (an absolute path as is)
+    model_sha256 = "3c6f...e1"         # required; the SHA-256 of the model file (sha256sum), 64 hex digits
 
     [input]
     name = "obs"                       # required; a graph input of the model
@@ -64,6 +65,11 @@ negative brake. A non-finite ``y`` stays NaN, so the cage's fail-safe sees it.
 Numbers must be finite, scales non-zero; unknown keys are errors. A bad card
 is an :class:`OnnxCardError` naming the card and the field, e.g.
 ``examples/onnx/x.card.toml: observation[2].field: unknown field 'gap' (allowed: ...)``.
+``model_sha256`` pins the model: a model file whose bytes hash to anything else (a
+swapped or edited ``.onnx``) is refused before it is parsed, naming the card, the
+field and both hashes' first digits; a card without it is refused too. Cards are at
+most :data:`MAX_CARD_BYTES`, models at most :data:`MAX_MODEL_BYTES`, both read only
+from regular files (:func:`cageverify.io.read_bytes`: a FIFO never blocks a load).
 The model's batch axis may be symbolic or fixed at 1 (then rows run one at a time).
 
 Engines
@@ -116,7 +122,8 @@ from __future__ import annotations
 import hashlib
 import logging
 import math
-import tomllib
+import os
+import re
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from enum import StrEnum
@@ -126,10 +133,15 @@ from typing import Any, Protocol
 import numpy as np
 
 from cageverify.errors import InputError, InternalError
+from cageverify.io import decode_text, loads_toml, read_bytes
 
 log = logging.getLogger(__name__)
 
 CARD_VERSION = 1
+#: the largest card and model file read [bytes]
+MAX_CARD_BYTES = 2**20
+MAX_MODEL_BYTES = 256 * 2**20
+_SHA256 = re.compile(r"[0-9a-f]{64}")
 #: cross-check tolerance: |ours - ort| <= ATOL + RTOL * |ort|, elementwise (float32 rounding
 #: of a differently ordered accumulation stays orders of magnitude below this)
 CROSS_CHECK_ATOL = 1e-5
@@ -213,15 +225,28 @@ def _tensor_info(vi: Any) -> TensorInfo:
     return TensorInfo(vi.name, dtype, tuple(dims))
 
 
+def read_model_bytes(path: str | Path) -> bytes:
+    """A model file's bytes (a regular file of at most :data:`MAX_MODEL_BYTES`), else an
+    :class:`OnnxModelError`."""
+    p = Path(path)
+    try:
+        return read_bytes(p, None, max_bytes=MAX_MODEL_BYTES)
+    except InputError as err:
+        raise OnnxModelError(p, None, f"cannot read the model: {err.problem}") from None
+
+
 def read_model(path: str | Path) -> tuple[Any, bytes]:
     """(onnx.ModelProto, the file's bytes); :class:`OnnxModelError` if it is no ONNX model."""
+    p = Path(path)
+    data = read_model_bytes(p)
+    return parse_model(data, p), data
+
+
+def parse_model(data: bytes, path: str | Path) -> Any:
+    """The onnx.ModelProto in ``data`` (read from ``path``); :class:`OnnxModelError` if it is none."""
     import onnx
 
     p = Path(path)
-    try:
-        data = p.read_bytes()
-    except OSError as err:
-        raise OnnxModelError(p, None, f"cannot read the model: {err.strerror or err}") from None
     try:
         model = onnx.load_from_string(data)
     except Exception as err:  # protobuf's DecodeError and whatever onnx wraps it in
@@ -229,7 +254,7 @@ def read_model(path: str | Path) -> tuple[Any, bytes]:
     # protobuf parses many byte strings leniently: insist on the parts every model has
     if model.ir_version <= 0 or not model.HasField("graph") or not model.opset_import:
         raise OnnxModelError(p, None, "not an ONNX model (no ir_version, graph or opset_import)")
-    return model, data
+    return model
 
 
 def default_opset(model: Any, source: str | Path) -> int:
@@ -904,6 +929,7 @@ class Card:
     action_offset: float
     name: str = ""
     description: str = ""
+    model_sha256: str = ""  # the SHA-256 of the model file's bytes the card pins
 
     def features_of(self, obs: np.ndarray) -> np.ndarray:
         """obs (..., 4) -> model features (..., F) float32: (ours - offset) * scale."""
@@ -973,21 +999,29 @@ def load_card(path: str | Path) -> tuple[Card, bytes]:
     """Parse and check a card (not yet against its model); returns it and its bytes."""
     p = Path(path)
     try:
-        data = p.read_bytes()
-    except OSError as err:
-        raise OnnxCardError(p, None, f"cannot read the card: {err.strerror or err}") from None
+        data = read_bytes(p, None, max_bytes=MAX_CARD_BYTES)
+    except InputError as err:
+        raise OnnxCardError(p, None, f"cannot read the card: {err.problem}") from None
     try:
-        doc = tomllib.loads(data.decode("utf-8"))
-    except UnicodeDecodeError:
-        raise OnnxCardError(p, None, "not UTF-8 text") from None
-    except tomllib.TOMLDecodeError as err:
-        raise OnnxCardError(p, None, f"not valid TOML: {_one_line(err)}") from None
+        doc = loads_toml(decode_text(data, p), p)
+    except InputError as err:
+        raise OnnxCardError(p, None, _one_line(err.problem)) from None
     top = _Table(p, "", doc)
-    top.only("card_version", "name", "description", "model", "input", "observation", "output", "action")
+    top.only("card_version", "name", "description", "model", "model_sha256", "input", "observation", "output",
+             "action")
     version = top.integer("card_version")
     if version != CARD_VERSION:
         raise top.err("card_version", f"unsupported version {version} (this cageverify reads {CARD_VERSION})")
-    model = p.parent / top.string("model")
+    model_name = top.string("model")
+    if "\0" in model_name:
+        raise top.err("model", "holds a NUL character")
+    model = p.parent / model_name
+    if "model_sha256" not in top.data:
+        raise top.err("model_sha256", f"missing: a card pins its model by SHA-256 (model_sha256 = the sha256sum "
+                      f"of {Path(model_name).name}), so that a swapped model is refused")
+    pin = top.string("model_sha256")
+    if not _SHA256.fullmatch(pin):
+        raise top.err("model_sha256", f"must be the model's SHA-256 as 64 lower-case hex digits, got {pin[:80]!r}")
 
     inp = _Table(p, "input", top.get("input", True))
     inp.only("name", "shape", "window")
@@ -1032,7 +1066,8 @@ def load_card(path: str | Path) -> tuple[Card, bytes]:
                 output_index=out.integer("index", required=False, default=-1),
                 action_scale=act.number("scale", default=1.0, nonzero=True),
                 action_offset=act.number("offset", default=0.0),
-                name=top.string("name", required=False), description=top.string("description", required=False))
+                name=top.string("name", required=False), description=top.string("description", required=False),
+                model_sha256=pin)
     return card, data
 
 
@@ -1193,12 +1228,16 @@ def load_onnx_policy(path: str | Path, *, engine: Engine | str = Engine.AUTO) ->
     card, card_bytes = load_card(card_path)
     if p.suffix == ".onnx" and p.resolve() != card.model_path.resolve():
         raise OnnxCardError(card_path, "model", f"names {card.model_path}, not the model {p} it is beside")
-    if not card.model_path.is_file():
+    if not os.path.lexists(card.model_path):
         raise OnnxCardError(card_path, "model", f"no such model file {str(card.model_path)!r}")
-    model, model_bytes = read_model(card.model_path)
+    model_bytes = read_model_bytes(card.model_path)
+    sha = hashlib.sha256(model_bytes).hexdigest()
+    if sha != card.model_sha256:  # before the bytes are parsed: a swapped model is never even decoded
+        raise OnnxCardError(card_path, "model_sha256", f"expected {card.model_sha256[:16]}..., but "
+                            f"{card.model_path.name} has {sha[:16]}...: not the model the card pins, refused")
+    model = parse_model(model_bytes, card.model_path)
     opset = default_opset(model, card.model_path)
     fixed_batch = _check_card_fits(card, model)
-    sha = hashlib.sha256(model_bytes).hexdigest()
     card_sha = hashlib.sha256(card_bytes).hexdigest()
     base: dict[str, Any] = dict(requested=eng, model_path=str(card.model_path), card_path=str(card_path),
                                 onnx_sha256=sha, card_sha256=card_sha, opset=opset,

@@ -85,7 +85,8 @@ def write_card(folder: Path, model: Path, *, name: str = "card.toml", input_name
                features: Sequence[str] = ("v_host_mps", "a_host_mps2", "v_rel_mps", "th_s"),
                extra: str = "") -> Path:
     obs = "".join(f'\n[[observation]]\nfield = "{f}"\n' for f in features)
-    text = (f'card_version = 1\nmodel = "{model}"\n\n[input]\nname = "{input_name}"\n'
+    pin = hashlib.sha256(model.read_bytes()).hexdigest() if model.is_file() else "0" * 64
+    text = (f'card_version = 1\nmodel = "{model}"\nmodel_sha256 = "{pin}"\n\n[input]\nname = "{input_name}"\n'
             f"shape = {list(shape)}\nwindow = {window}\n{obs}\n[output]\nname = \"{output}\"\n"
             f"index = {index}\n{extra}")
     path = folder / name
@@ -585,7 +586,7 @@ def test_not_onnx(content: bytes, tmp_path: Path) -> None:
 
 
 def test_missing_model_file() -> None:
-    with pytest.raises(OnnxModelError, match=r"nowhere.onnx: cannot read the model: No such file"):
+    with pytest.raises(OnnxModelError, match=r"nowhere.onnx: cannot read the model: no such file"):
         OnnxGraph.load("nowhere.onnx")
 
 
