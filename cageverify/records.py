@@ -31,9 +31,9 @@ Conventions shared by every record:
 
 from __future__ import annotations
 
-import json
 import math
 import numbers
+import os
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -41,6 +41,7 @@ from typing import TYPE_CHECKING, Any
 from cageverify import evidence as ev
 from cageverify.errors import InputError
 from cageverify.evidence import Check, Evidence, Kind, Table, Verdict
+from cageverify.io import load_json, loads_json, read_text
 
 if TYPE_CHECKING:
     from cageverify.analysis.repair import RepairResult
@@ -232,13 +233,18 @@ def _round(x: object, nd: int) -> float | int | str:
     return round(float(x), nd) if nd else round(float(x))
 
 
+#: the largest campaign result or metrics file a record is made from [bytes]
+MAX_RESULT_BYTES = 256 * 2**20
+
+
 def _read_json(path: Path, what: str) -> Any:
+    """A command's JSON output, read as untrusted input (:func:`cageverify.io.load_json`)."""
+    if not os.path.lexists(path):
+        raise RecordError(path, None, f"no such file: not a {what}")
     try:
-        return json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise RecordError(path, None, f"no such file: not a {what}") from None
-    except (OSError, ValueError) as e:
-        raise RecordError(path, None, f"not a readable {what} ({e})") from None
+        return load_json(path, max_bytes=MAX_RESULT_BYTES)
+    except InputError as e:
+        raise RecordError(path, e.field, f"not a readable {what} ({e.problem})") from None
 
 
 def _manifest(out: Path) -> list[Path]:
@@ -515,18 +521,21 @@ def train(evidence_dir: str | Path, run_dir: str | Path, cfg_path: str | Path, *
     run = Path(run_dir)
     cfg = cfgmod.load(cfg_path)
     metrics_path = run / "metrics.jsonl"
+    if not os.path.lexists(metrics_path):
+        raise RecordError(metrics_path, None, "no such file: not a finished training run")
     try:
-        lines = metrics_path.read_text(encoding="utf-8").splitlines()
-        rows = [json.loads(line) for line in lines if line.strip()]
+        lines = read_text(metrics_path, None, max_bytes=MAX_RESULT_BYTES).splitlines()
+        # a diverged loss is logged as NaN: allowed here, the figures below are checked
+        rows = [loads_json(line, metrics_path, allow_nan=True) for line in lines if line.strip()]
         returns = [float(r["charts/episode_return"]) for r in rows]
         collisions = sum(bool(r["charts/collision"]) for r in rows)
-    except FileNotFoundError:
-        raise RecordError(metrics_path, None, "no such file: not a finished training run") from None
-    except (OSError, ValueError, KeyError, TypeError) as e:
+    except InputError as e:
+        raise RecordError(metrics_path, e.field, f"not readable training metrics ({e.problem})") from None
+    except (ValueError, KeyError, TypeError) as e:
         raise RecordError(metrics_path, None, f"not readable training metrics ({e})") from None
     if not rows:
         raise RecordError(metrics_path, None, "no episode logged")
-    ran = _read_json(run / "config.json", "training run's config") if (run / "config.json").is_file() else {}
+    ran = _read_json(run / "config.json", "training run's config") if os.path.lexists(run / "config.json") else {}
     seed = ran.get("seed", cfg.seed) if isinstance(ran, dict) else cfg.seed
     hit = _to95(returns)
     best = max((sum(returns[i - TRAIN_WINDOW + 1:i + 1]) / TRAIN_WINDOW

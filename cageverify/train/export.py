@@ -10,7 +10,11 @@ A policy folder holds
 * ``policy.onnx``: the same actor for external tools (input ``obs`` of shape
   (batch, window, 4), output ``action`` (batch, window); the last column is the action).
 
-:func:`load_policy` refuses a folder whose card does not match its weights.
+:func:`load_policy` refuses a folder whose card does not match its weights, and reads
+both as untrusted input: regular files of bounded size (:data:`MAX_CARD_BYTES`,
+:data:`MAX_WEIGHTS_BYTES`), a card whose sizes are integers in range
+(:data:`MAX_UNITS`, :data:`MAX_WINDOW`) and match the weights' own shapes, so a card
+cannot make cageverify allocate more than its weights file holds.
 """
 
 from __future__ import annotations
@@ -27,7 +31,7 @@ import torch
 
 from cageverify import __version__
 from cageverify.errors import InputError
-from cageverify.io import atomic_write_bytes, atomic_write_text
+from cageverify.io import atomic_write_bytes, atomic_write_text, loads_json, read_bytes, read_text
 from cageverify.train.config import TrainConfig
 from cageverify.train.nets import OBS_SCALE, Actor
 
@@ -38,6 +42,14 @@ OBSERVATION = [
     {"name": "v_rel_mps", "unit": "m/s", "meaning": "v_host - v_lead (closing speed)"},
     {"name": "th_s", "unit": "s", "meaning": "time headway gap / v_host, capped at 10 s"},
 ]
+
+
+#: the largest policy card and weights file read [bytes]
+MAX_CARD_BYTES = 4 * 2**20
+MAX_WEIGHTS_BYTES = 64 * 2**20
+#: the most units per layer, and the longest window, a policy card may declare (the paper's are 50 and 16, 8)
+MAX_UNITS = 4096
+MAX_WINDOW = 10_000
 
 
 class PolicyError(InputError):
@@ -78,7 +90,7 @@ def export_policy(actor: Actor, cfg: TrainConfig, spec_sha256: str, out_dir: str
             torch.onnx.export(actor, (torch.zeros(1, cfg.window, 4),), str(tmp), dynamo=False,
                               input_names=["obs"], output_names=["action"], dynamic_axes={"obs": {0: "batch"}})
         tmp.replace(onnx_path)
-        card["onnx_sha256"] = sha256_bytes(onnx_path.read_bytes())
+        card["onnx_sha256"] = sha256_bytes(read_bytes(onnx_path, None, max_bytes=None))
     atomic_write_text(out / "policy.json", json.dumps(card, indent=2) + "\n")
     return out
 
@@ -144,34 +156,66 @@ class LoadedPolicy:
         return np.tanh(h @ self._head[0] + self._head[1])[:, 0].astype(np.float64)
 
 
+def _card_int(card: dict[str, Any], key: str, source: Path, top: int) -> int:
+    v = card[key]
+    if isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= top:
+        raise PolicyError(source, key, f"must be an integer in [1, {top}], got {v!r}")
+    return v
+
+
 def load_policy(path: str | Path) -> LoadedPolicy:
     """Load a policy folder (or its policy.json), checking the card against the weights."""
     p = Path(path)
     folder = p.parent if p.suffix == ".json" else p
     card_path = folder / "policy.json"
     try:
-        card = json.loads(card_path.read_text(encoding="utf-8"))
-    except OSError as err:
-        raise PolicyError(card_path, None, f"cannot read the policy card: {err.strerror or err}") from None
-    except ValueError as err:
-        raise PolicyError(card_path, None, f"not valid JSON: {err}") from None
+        text = read_text(card_path, None, max_bytes=MAX_CARD_BYTES)
+    except InputError as err:
+        raise PolicyError(card_path, None, f"cannot read the policy card: {err.problem}") from None
+    try:
+        card = loads_json(text, card_path)
+    except InputError as err:
+        raise PolicyError(card_path, None, err.problem) from None
+    if not isinstance(card, dict):
+        raise PolicyError(card_path, None, f"must be a JSON object, not {type(card).__name__}")
     for key in ("architecture", "hidden", "lstm_units", "window", "weights_sha256", "observation_scale"):
         if key not in card:
             raise PolicyError(card_path, key, "missing from the policy card")
     if card.get("card_version") != CARD_VERSION:
         raise PolicyError(card_path, "card_version", f"unsupported version {card.get('card_version')!r}")
-    if list(card["observation_scale"]) != list(OBS_SCALE):
+    if card["architecture"] not in ("deep", "shallow"):
+        raise PolicyError(card_path, "architecture", f"must be 'deep' or 'shallow', got {card['architecture']!r}")
+    hidden = _card_int(card, "hidden", card_path, MAX_UNITS)
+    lstm_units = _card_int(card, "lstm_units", card_path, MAX_UNITS)
+    _card_int(card, "window", card_path, MAX_WINDOW)
+    if not isinstance(card["observation_scale"], list) or list(card["observation_scale"]) != list(OBS_SCALE):
         raise PolicyError(card_path, "observation_scale", "does not match this cageverify's observation scaling")
+    if not isinstance(card["weights_sha256"], str):
+        raise PolicyError(card_path, "weights_sha256", "must be a string")
     weights_path = folder / "policy.pt"
     try:
-        data = weights_path.read_bytes()
-    except OSError as err:
-        raise PolicyError(weights_path, None, f"cannot read the weights: {err.strerror or err}") from None
+        data = read_bytes(weights_path, None, max_bytes=MAX_WEIGHTS_BYTES)
+    except InputError as err:
+        raise PolicyError(weights_path, None, f"cannot read the weights: {err.problem}") from None
     if sha256_bytes(data) != card["weights_sha256"]:
         raise PolicyError(weights_path, None, "weights do not match the card's weights_sha256")
-    actor = Actor(card["architecture"], int(card["hidden"]), int(card["lstm_units"]))
     try:
-        state = torch.load(io.BytesIO(data), weights_only=True)
+        state = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
+    except Exception as err:  # a pickle naming code, a corrupt zip: torch's own exception types
+        first = next((line.strip() for line in str(err).splitlines() if "GLOBAL" in line), "") or \
+            " ".join(str(err).split())[:200]
+        raise PolicyError(weights_path, None, f"not a weights-only state dict ({first})") from None
+    # the card's sizes must be the weights' own before a network of those sizes is built
+    want = {"ff.0.weight": (hidden, 4), "head.weight": (1, lstm_units if card["architecture"] == "deep" else hidden)}
+    if not isinstance(state, dict):
+        raise PolicyError(weights_path, None, f"must hold a state dict, not {type(state).__name__}")
+    for key, shape in want.items():
+        t = state.get(key)
+        if not isinstance(t, torch.Tensor) or tuple(t.shape) != shape:
+            got = list(t.shape) if isinstance(t, torch.Tensor) else type(t).__name__
+            raise PolicyError(weights_path, key, f"is {got}, but the card's architecture needs {list(shape)}")
+    actor = Actor(card["architecture"], hidden, lstm_units)
+    try:
         actor.load_state_dict(state)
     except Exception as err:
         raise PolicyError(weights_path, None, f"weights do not fit the card's architecture ({err})") from None
