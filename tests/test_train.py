@@ -148,3 +148,13 @@ def test_bad_config_is_one_line_exit_2(tmp_path: Path, text: str, field: str) ->
     assert r.returncode == 2
     assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
     assert str(bad) in r.stderr and field in r.stderr
+
+
+@pytest.mark.parametrize("text", ["", "\n# nothing\n", "episodes = 3\n"])
+def test_a_config_without_a_name_is_refused_not_the_default_model(tmp_path: Path, text: str) -> None:
+    """An empty or cut-off file used to train the default model for hours; a config names its model."""
+    p = tmp_path / "cfg.toml"
+    p.write_text(text)
+    with pytest.raises(cfgmod.ConfigError) as err:
+        cfgmod.load(p)
+    assert err.value.field == "name" and "missing" in err.value.problem

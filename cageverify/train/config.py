@@ -202,6 +202,8 @@ def load(path: str | Path, **overrides: Any) -> TrainConfig:
         check_sizes(cfg)
     except ConfigValueError as err:
         raise ConfigError(p, err.field, err.problem) from None
+    if "name" not in values:  # an empty or cut-off file is not the default model by accident
+        raise ConfigError(p, "name", "missing required key (a config names its model, e.g. name = \"ddpg\")")
     given = {k: v for k, v in overrides.items() if v is not None}
     for k in given:
         if k not in known:
