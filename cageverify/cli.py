@@ -337,8 +337,11 @@ def train(
     _hold(ctx, out_dir, "--out")
     with Progress(console=err, transient=True, disable=json_out) as prog:
         task = prog.add_task(f"training {cfg.name}", total=cfg.episodes)
-        result = train_main(cfg, out_dir, resume=resume,
-                            progress=lambda k, n: prog.update(task, completed=k, total=n))
+        try:
+            result = train_main(cfg, out_dir, resume=resume,
+                                progress=lambda k, n: prog.update(task, completed=k, total=n))
+        except InputError as e:  # e.g. a checkpoint that is not a weights-only one
+            _fail(e)
     doc = {"out": str(result.out_dir), "episodes": result.episodes, "env_steps": result.env_steps,
            "updates": result.updates, "collisions": result.collisions, "wall_s": round(result.wall_s, 2)}
     if evidence:

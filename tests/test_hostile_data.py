@@ -109,9 +109,6 @@ def test_train_resume_of_a_planted_checkpoint_is_exit_2_and_one_line(tmp_path: P
     cfg.write_text('name = "tiny"\n' + "".join(f"{k} = {v}\n" for k, v in TINY.items()))
     proc = run_cli("train", cfg, "-o", run, "--resume")
     assert not marker.exists(), "the checkpoint's pickle ran code"
-    if proc.returncode == 3 and "InputError" in proc.stderr:
-        pytest.xfail("cageverify.cli.train lets the trainer's InputError through as an internal error (exit 3): "
-                     "cli.py must wrap train_main in `except InputError as e: _fail(e)`")
     lines = stderr_lines(proc)
     assert proc.returncode == 2 and len(lines) == 1, proc.stderr
     assert "checkpoint.pt: not a weights-only checkpoint" in lines[0] and "Traceback" not in proc.stderr
