@@ -337,6 +337,23 @@ def test_recheck_runs_only_cageverify_commands(root: Path, case: int) -> None:
     assert line.startswith(f"error: {path.relative_to(root)}: {field}: ") and problem in line, line
 
 
+@pytest.mark.parametrize("case", range(len(_refused_commands(Path("m")))),
+                         ids=[c[0] for c in _refused_commands(Path("m"))])
+def test_the_library_recheck_default_runner_refuses_the_same_commands(root: Path, case: int) -> None:
+    """report.builder.recheck's default runner ran any argv with no limit, for library callers."""
+    from cageverify.report import builder
+
+    marker = root / "MARKER"
+    _, argv, _field, problem = _refused_commands(marker)[case]
+    (root / "ev").mkdir()
+    (root / "ev" / "plant.py").write_text(f"open({str(marker)!r}, 'w')\n")
+    (root / "t.py").write_text("def test_x(): pass\n")
+    put(root, "EV-x", argv)
+    with pytest.raises(InputError, match=problem.split(":")[0]):
+        builder.recheck(root / "ev", root)
+    assert not marker.exists(), "a refused command ran"
+
+
 def test_a_refused_record_stops_the_recheck_before_anything_runs(root: Path) -> None:
     marker = root / "RAN"
     (root / "mark.py").write_text(f"open({str(marker)!r}, 'w')\n")

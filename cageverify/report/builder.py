@@ -24,10 +24,13 @@ several commits or from a dirty tree gives no issue date, and says why.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import logging
+import os
 import shlex
+import signal
 import subprocess
 import sys
 from collections.abc import Callable, Mapping, Sequence
@@ -321,16 +324,24 @@ class RecheckOutcome:
     notes: tuple[str, ...] = ()
 
 
-def run_subprocess(argv: Sequence[str], cwd: Path, timeout_s: float | None = None) -> int:
-    """The default runner: ``argv`` in ``cwd``; ``cageverify`` is the console script
-    installed beside this Python when there is one."""
-    args = list(argv)
-    if args and args[0] == "cageverify":
-        script = Path(sys.executable).parent / "cageverify"
-        if script.exists():
-            args[0] = str(script)
-    return subprocess.run(args, cwd=cwd, check=False, timeout=timeout_s,
-                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL).returncode
+def run_subprocess(argv: Sequence[str], cwd: Path, timeout_s: float | None = 3600.0) -> int:
+    """The default runner: a record's command is untrusted, so it runs only if
+    :func:`cageverify.evidence.check_recheck` allows it, as this Python's
+    ``-P -m cageverify.cli`` (no shell, no program looked up on PATH), in a session of its
+    own, killed at ``timeout_s`` (then the exit code is -9, which no verdict expects).
+    ``cageverify report recheck`` uses its own runner with ``--time-limit``."""
+    ev.check_recheck(argv, None, root=cwd)
+    proc = subprocess.Popen([sys.executable, "-P", "-m", "cageverify.cli", *list(argv)[1:]], cwd=cwd,
+                            stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True)
+    try:
+        return proc.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        return -9
+    finally:
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
 
 
 def recheck(evidence_dir: str | Path, root: str | Path, run: Runner = run_subprocess,
@@ -342,6 +353,11 @@ def recheck(evidence_dir: str | Path, root: str | Path, run: Runner = run_subpro
         unknown = [i for i in ids if i not in records and i not in corrupt]
         if unknown:
             raise InputError(d, None, f"no evidence record {unknown[0]}")
+    if run is run_subprocess:  # the default runner: every command checked before any runs
+        for rid in sorted(records if ids is None else [i for i in ids if i in records]):
+            rec = records[rid]
+            if rec.recheck and rec.reproducible:
+                ev.check_recheck(rec.recheck, ev.record_path(d, rid), root=root_p, evidence_dir=d)
     out = []
     for rid in sorted({*records, *corrupt} if ids is None else ids):
         if rid in corrupt:
