@@ -137,6 +137,11 @@ MAX_TRACE_BYTES = 2**30
 MAX_META_BYTES = 4 * 2**20
 
 
+class TraceMetaError(InputError, ValueError):
+    """Unreadable cageverify metadata of a trace (also a ValueError, what a malformed
+    document always was for readers that wrap it)."""
+
+
 def read_meta(path: str | Path) -> dict[str, Any]:
     """The cageverify metadata of a trace file: an untrusted JSON object, bounded in size and
     nesting, or an :class:`~cageverify.errors.InputError` naming the file."""
@@ -145,16 +150,17 @@ def read_meta(path: str | Path) -> dict[str, Any]:
     try:
         md = pq.read_metadata(p).metadata or {}
     except (pa.ArrowException, OSError, ValueError) as err:
-        raise InputError(p, None, f"not a readable Parquet file ({str(err).strip()[:160]})") from None
+        raise TraceMetaError(p, None, f"not a readable Parquet file ({str(err).strip()[:160]})") from None
     raw = md.get(META_KEY)
     if not raw:
         return {}
     if len(raw) > MAX_META_BYTES:
-        raise InputError(p, "metadata", f"{len(raw)} bytes of metadata, more than the {MAX_META_BYTES} accepted")
+        raise TraceMetaError(p, "metadata", f"{len(raw)} bytes of metadata, more than the {MAX_META_BYTES} "
+                                            "accepted")
     try:
         doc = loads_json(decode_text(raw, p, "metadata"), p, allow_nan=True)  # written by json.dumps
     except InputError as err:
-        raise InputError(p, "metadata", err.problem) from None
+        raise TraceMetaError(p, "metadata", err.problem) from None
     if not isinstance(doc, dict):
-        raise InputError(p, "metadata", f"must be a JSON object, got {type(doc).__name__}")
+        raise TraceMetaError(p, "metadata", f"must be a JSON object, got {type(doc).__name__}")
     return doc

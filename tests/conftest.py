@@ -42,14 +42,80 @@ INF = None
 # ---------------------------------------------------------------- the CLI
 
 
-def run_cli(*args: str | Path, cwd: Path | None = None, timeout_s: float = 120.0
-            ) -> subprocess.CompletedProcess[str]:
-    """Run ``cageverify ARGS...`` as a subprocess, capturing text output."""
-    env = dict(os.environ)
-    env.pop("COLUMNS", None)  # rich must not get a say in line breaks through the environment
-    env["PYTHONWARNINGS"] = "ignore"
-    return subprocess.run([str(CLI), *map(str, args)], capture_output=True, text=True,
-                          cwd=cwd, env=env, timeout=timeout_s, check=False)
+def run_cli(*args: str | Path, cwd: Path | None = None, timeout_s: float = 120.0,
+            subprocess_: bool = False) -> subprocess.CompletedProcess[str]:
+    """Run ``cageverify ARGS...`` and capture its exit code and text output.
+
+    By default in this process, through :func:`cageverify.cli.main` (the console
+    script's own entry point), which saves the second of interpreter start and imports
+    a subprocess costs: the suite runs hundreds of commands. A command that starts
+    worker processes (``--jobs`` above 1), a test that asks with ``subprocess_=True``,
+    or ``CAGEVERIFY_TEST_SUBPROCESS=1`` for the whole suite, runs the installed console
+    script as a subprocess instead."""
+    argv = [str(a) for a in args]
+    import threading
+
+    if (subprocess_ or os.environ.get("CAGEVERIFY_TEST_SUBPROCESS") or _starts_workers(argv)
+            or threading.current_thread() is not threading.main_thread()):  # cwd, stdout, alarms: per process
+        env = dict(os.environ)
+        env.pop("COLUMNS", None)  # rich must not get a say in line breaks through the environment
+        env["PYTHONWARNINGS"] = "ignore"
+        return subprocess.run([str(CLI), *argv], capture_output=True, text=True,
+                              cwd=cwd, env=env, timeout=timeout_s, check=False)
+    return _run_in_process(argv, cwd, timeout_s)
+
+
+def _starts_workers(argv: Sequence[str]) -> bool:
+    for i, a in enumerate(argv):
+        value = a.split("=", 1)[1] if a.startswith("--jobs=") else argv[i + 1] if (
+            a in ("--jobs", "-j") and i + 1 < len(argv)) else None
+        if value is not None and value.strip() != "1":
+            return True
+    return False
+
+
+def _run_in_process(argv: list[str], cwd: Path | None, timeout_s: float) -> subprocess.CompletedProcess[str]:
+    import contextlib
+    import io
+    import logging
+    import signal
+    import warnings
+
+    from cageverify import cli
+
+    out, err = io.StringIO(), io.StringIO()
+    root = logging.getLogger()
+    handlers, level = list(root.handlers), root.level
+    here, saved_argv = os.getcwd(), sys.argv
+
+    def _hang(signum: int, frame: object) -> None:
+        raise TimeoutError(f"cageverify {' '.join(argv)}: no answer within {timeout_s} s")
+
+    old_alarm = signal.signal(signal.SIGALRM, _hang)
+    signal.setitimer(signal.ITIMER_REAL, timeout_s)
+    code: int = 0
+    try:
+        if cwd is not None:
+            os.chdir(cwd)
+        sys.argv = [str(CLI), *argv]
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err), warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            try:
+                cli.main(argv)
+            except SystemExit as e:
+                code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
+    except TimeoutError as e:
+        raise subprocess.TimeoutExpired([str(CLI), *argv], timeout_s, out.getvalue(), err.getvalue()) from e
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, old_alarm)
+        sys.argv = saved_argv
+        os.chdir(here)
+        for h in list(root.handlers):  # `-v` configures logging: leave it as it was
+            if h not in handlers:
+                root.removeHandler(h)
+        root.setLevel(level)
+    return subprocess.CompletedProcess([str(CLI), *argv], code, out.getvalue(), err.getvalue())
 
 
 def stderr_lines(proc: subprocess.CompletedProcess[str]) -> list[str]:

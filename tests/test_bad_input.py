@@ -4,9 +4,7 @@ one line on stderr naming file, field and problem, never a traceback)."""
 
 from __future__ import annotations
 
-import os
 import subprocess
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -166,8 +164,7 @@ CliRuns = dict[str, tuple[Path, subprocess.CompletedProcess[str]]]
 
 @pytest.fixture(scope="module")
 def cli_runs(tmp_path_factory: pytest.TempPathFactory) -> CliRuns:
-    """`cageverify prove FILE` on every CLI case, run a few at a time (each run is
-    a fresh interpreter, so this is where the suite's time goes)."""
+    """`cageverify prove FILE` on every CLI case (in this process: see conftest.run_cli)."""
     root = tmp_path_factory.mktemp("bad_specs")
 
     def one(case: Bad) -> tuple[str, tuple[Path, subprocess.CompletedProcess[str]]]:
@@ -176,8 +173,7 @@ def cli_runs(tmp_path_factory: pytest.TempPathFactory) -> CliRuns:
         path = write_spec(d, case.content)
         return case.id, (path, run_cli("prove", str(path)))
 
-    with ThreadPoolExecutor(max_workers=max(2, os.cpu_count() or 2)) as pool:
-        return dict(pool.map(one, CLI_CASES))
+    return dict(one(c) for c in CLI_CASES)
 
 
 @pytest.mark.parametrize("case", CLI_CASES, ids=[c.id for c in CLI_CASES])

@@ -130,8 +130,9 @@ def test_backends_agree_bit_for_bit(tmp_path: Path) -> None:
     for name, kw in {"inline": {"jobs": 1}, "processes": {"jobs": 2},
                      "ray": {"backend": "ray", "jobs": 2}}.items():
         out = tmp_path / name
-        rows = naturalistic.evaluate(refs, spec, out, episodes=2, shard_size=1, **kw)  # type: ignore[arg-type]
-        assert [r["episodes"] for r in rows] == [2, 2]
+        # one 5-minute episode per policy: two shards, one per policy, so two workers share the plan
+        rows = naturalistic.evaluate(refs, spec, out, episodes=1, shard_size=1, **kw)  # type: ignore[arg-type]
+        assert [r["episodes"] for r in rows] == [1, 1]
         trees[name] = _digest_tree(out)
     assert trees["inline"] == trees["processes"] == trees["ray"]
     assert any(k.endswith(".parquet") for k in trees["inline"]), "traces are part of the comparison"

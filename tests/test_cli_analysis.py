@@ -39,7 +39,7 @@ def test_lipschitz_of_a_shipped_shallow_actor() -> None:
 
 def test_analysis_bad_input_is_one_line_and_exit_2(tmp_path: Path) -> None:
     for args, needle in ((["rss", "--friction", "1.5"], "friction"),
-                         (["repair", "--knot-step", "0"], "knot_step"),
+                         (["repair", "--knot-step", "0"], "--knot-step"),
                          (["lipschitz", str(tmp_path)], "policy.json")):
         proc = run_cli(*args)
         lines = stderr_lines(proc)

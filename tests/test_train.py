@@ -19,6 +19,7 @@ from cageverify.train.config import TrainConfig
 from cageverify.train.export import PolicyError, load_policy
 from cageverify.train.replay import SequenceReplay
 from cageverify.train.trainer import main
+from tests.conftest import run_cli
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = sorted(p for p in (ROOT / "training").glob("*.toml") if p.stem != "a2c")  # a2c.toml: the A2C baseline (test_a2c.py)
@@ -82,7 +83,7 @@ def test_killed_run_resumes_to_the_uninterrupted_result(tmp_path: Path) -> None:
     cfg_file.write_text('name = "ddpg_sc"\nepisodes = 8\nnum_envs = 2\nepisode_steps = 400\n'
                         "warmup_steps = 200\nreplay_size = 4000\n")
     ref, run = tmp_path / "ref", tmp_path / "run"
-    subprocess.run([CLI, "train", str(cfg_file), "-o", str(ref), "--json"], check=True, capture_output=True)
+    assert run_cli("train", cfg_file, "-o", ref, "--json", timeout_s=300).returncode == 0  # the reference run
     proc = subprocess.Popen([CLI, "train", str(cfg_file), "-o", str(run), "--json"],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     deadline = time.time() + 120
@@ -92,8 +93,7 @@ def test_killed_run_resumes_to_the_uninterrupted_result(tmp_path: Path) -> None:
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
     assert not (run / "policy").exists(), "the run finished before the kill: make it longer"
-    subprocess.run([CLI, "train", str(cfg_file), "-o", str(run), "--resume", "--json"], check=True,
-                   capture_output=True)
+    assert run_cli("train", cfg_file, "-o", run, "--resume", "--json", timeout_s=300).returncode == 0
     assert _metrics(run) == _metrics(ref)
     w = [json.loads((d / "policy" / "policy.json").read_text())["weights_sha256"] for d in (ref, run)]
     assert w[0] == w[1]
@@ -144,7 +144,7 @@ def test_bad_config_is_one_line_exit_2(tmp_path: Path, text: str, field: str) ->
     with pytest.raises(cfgmod.ConfigError) as err:
         cfgmod.load(bad)
     assert err.value.field == field
-    r = subprocess.run([CLI, "train", str(bad)], capture_output=True, text=True)
+    r = run_cli("train", bad)
     assert r.returncode == 2
     assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
     assert str(bad) in r.stderr and field in r.stderr
