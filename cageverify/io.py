@@ -346,11 +346,36 @@ def safe_component(name: object, source: str | Path | None, field: str | None) -
 LOCK_NAME = ".cageverify.lock"
 
 
+_HELD: dict[Path, int] = {}  # folders this process holds the lock of, and how many blocks hold it
+
+
 @contextlib.contextmanager
 def folder_lock(folder: str | Path, option: str | None = None) -> Iterator[None]:
     """Hold an exclusive lock on an output folder for the block: a second cageverify process
     writing into the same folder gets a one-line InputError at once instead of a race.
-    The lock is ``fcntl.flock`` on ``folder/.cageverify.lock``, so it dies with its holder."""
+    The lock is ``fcntl.flock`` on ``folder/.cageverify.lock``, so it dies with its holder.
+
+    Re-entrant within a process (two ``flock`` locks of one process on one file would
+    refuse each other), so a command can hold its folder for the whole run around library
+    calls that hold it for their part."""
+    key = Path(folder).resolve()
+    if key in _HELD:
+        _HELD[key] += 1
+        try:
+            yield
+        finally:
+            _HELD[key] -= 1
+        return
+    with _flock(folder, option):
+        _HELD[key] = 1
+        try:
+            yield
+        finally:
+            del _HELD[key]
+
+
+@contextlib.contextmanager
+def _flock(folder: str | Path, option: str | None) -> Iterator[None]:
     d = Path(folder)
     try:
         d.mkdir(parents=True, exist_ok=True)

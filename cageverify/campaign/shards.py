@@ -41,7 +41,6 @@ backend ran them (tested).
 from __future__ import annotations
 
 import concurrent.futures as cf
-import contextlib
 import hashlib
 import importlib
 import json
@@ -144,31 +143,8 @@ def _manifest(shards: Sequence[Shard], meta: dict[str, Any]) -> dict[str, Any]:
 #: the largest shard result file read back (a naturalistic shard of 60 episodes is ~250 kB)
 _MAX_RESULT_BYTES = 256 * 2**20
 
-_HELD: dict[Path, int] = {}  # folders this process holds the lock of, and how many blocks hold it
-
-
-@contextlib.contextmanager
-def locked(folder: str | Path, option: str | None = None) -> Iterator[None]:
-    """Hold :func:`cageverify.io.folder_lock` on ``folder`` for the block: another process
-    writing into it gets one InputError line ("in use by another cageverify run (pid N)").
-
-    Re-entrant within a process, so a command can hold its campaign folder for the whole
-    run (shards, summaries, evidence) around :func:`run`, which holds it for the shards
-    (two ``flock`` locks of one process on one file would refuse each other)."""
-    key = Path(folder).resolve()
-    if key in _HELD:
-        _HELD[key] += 1
-        try:
-            yield
-        finally:
-            _HELD[key] -= 1
-        return
-    with folder_lock(folder, option):
-        _HELD[key] = 1
-        try:
-            yield
-        finally:
-            del _HELD[key]
+#: the campaign folder's lock (re-entrant: the CLI holds it around a whole campaign)
+locked = folder_lock
 
 
 def _manifest_definitions(path: Path) -> dict[str, str]:

@@ -25,6 +25,7 @@ several commits or from a dirty tree gives no issue date, and says why.
 from __future__ import annotations
 
 import contextlib
+import functools
 import hashlib
 import json
 import logging
@@ -39,7 +40,7 @@ from pathlib import Path
 
 from cageverify import evidence as ev
 from cageverify.errors import CageverifyError, InputError
-from cageverify.io import atomic_write_bytes
+from cageverify.io import atomic_write_bytes, die_with_parent
 from cageverify.report import gsn, render
 from cageverify.report.gsn import Assessment, Case, ElementType, NodeState, NodeStatus
 
@@ -326,18 +327,33 @@ class RecheckOutcome:
 
 def run_subprocess(argv: Sequence[str], cwd: Path, timeout_s: float | None = 3600.0) -> int:
     """The default runner: a record's command is untrusted, so it runs only if
-    :func:`cageverify.evidence.check_recheck` allows it, as this Python's
-    ``-P -m cageverify.cli`` (no shell, no program looked up on PATH), in a session of its
-    own, killed at ``timeout_s`` (then the exit code is -9, which no verdict expects).
+    :func:`cageverify.evidence.check_recheck` allows it, through :func:`run_limited`
+    (then the exit code is -9 on the time limit, which no verdict expects).
     ``cageverify report recheck`` uses its own runner with ``--time-limit``."""
     ev.check_recheck(argv, None, root=cwd)
-    proc = subprocess.Popen([sys.executable, "-P", "-m", "cageverify.cli", *list(argv)[1:]], cwd=cwd,
-                            stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                            start_new_session=True)
+    rc = run_limited(argv, cwd, 3600.0 if timeout_s is None else timeout_s)
+    return -int(signal.SIGKILL) if rc is None else rc
+
+
+def recheck_argv(argv: Sequence[str]) -> list[str]:
+    """The process a (checked) recheck command starts: the cageverify of the running Python,
+    ``python -P -m cageverify.cli ARGS`` (``-P``: no module of the folder it runs in
+    shadows cageverify's own; no program is looked up on PATH)."""
+    return [sys.executable, "-P", "-m", "cageverify.cli", *argv[1:]]
+
+
+def run_limited(argv: Sequence[str], cwd: Path, time_limit_s: float) -> int | None:
+    """Run a checked recheck command in ``cwd``, in a process group of its own, with no
+    shell and no input; its exit code, or None when ``time_limit_s`` cut it short. On the
+    time limit, an interrupt or any other way out, and after it exits, the whole group is
+    killed, so nothing it started outlives the re-check."""
+    proc = subprocess.Popen(recheck_argv(argv), cwd=cwd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, start_new_session=True,
+                            preexec_fn=functools.partial(die_with_parent, os.getpid()))
     try:
-        return proc.wait(timeout=timeout_s)
+        return proc.wait(timeout=time_limit_s)
     except subprocess.TimeoutExpired:
-        return -9
+        return None
     finally:
         with contextlib.suppress(ProcessLookupError, PermissionError):
             os.killpg(proc.pid, signal.SIGKILL)

@@ -9,7 +9,7 @@ Mounted by :mod:`cageverify.cli`::
 * ``report check``: the same without rendering;
 * ``report recheck``: re-run every record's recheck command, say which no longer hold;
   only cageverify's own evidence-writing commands run (:func:`cageverify.evidence.check_recheck`),
-  each in its own process group under ``--time-limit`` (:func:`run_limited`);
+  each in its own process group under ``--time-limit`` (:func:`cageverify.report.builder.run_limited`);
 * ``record --id ID --kind KIND [--about ROLE=PATH ...] [--artefact PATH ...] -- CMD ARGS...``:
   run any command and record its outcome by its exit code (0 pass, 1 fail,
   anything else inconclusive), for the suites that have no command of their own
@@ -25,8 +25,6 @@ traceback).
 
 from __future__ import annotations
 
-import contextlib
-import functools
 import json
 import math
 import os
@@ -45,7 +43,7 @@ import typer
 from cageverify import evidence as ev
 from cageverify import records
 from cageverify.errors import InputError
-from cageverify.io import die_with_parent, load_json, printable
+from cageverify.io import load_json, printable
 
 report_app = typer.Typer(no_args_is_help=False, add_completion=False, pretty_exceptions_enable=False,
                          help="The safety case: weigh the GSN argument against the evidence records, "
@@ -212,31 +210,6 @@ def build_cmd(case: CaseOpt = DEFAULT_CASE, evidence: EvidenceOpt = DEFAULT_EVID
 RECHECK_TIME_LIMIT_S = 3600.0
 
 
-def recheck_argv(argv: Sequence[str]) -> list[str]:
-    """The process a (checked) recheck command starts: the cageverify of the running Python,
-    ``python -P -m cageverify.cli ARGS`` (``-P``: no module of the folder it runs in
-    shadows cageverify's own; no program is looked up on PATH)."""
-    return [sys.executable, "-P", "-m", "cageverify.cli", *argv[1:]]
-
-
-def run_limited(argv: Sequence[str], cwd: Path, time_limit_s: float) -> int | None:
-    """Run a checked recheck command in ``cwd``, in a process group of its own, with no
-    shell and no input; its exit code, or None when ``time_limit_s`` cut it short. On the
-    time limit, an interrupt or any other way out, and after it exits, the whole group is
-    killed, so nothing it started outlives the re-check."""
-    proc = subprocess.Popen(recheck_argv(argv), cwd=cwd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL, start_new_session=True,
-                            preexec_fn=functools.partial(die_with_parent, os.getpid()))
-    try:
-        return proc.wait(timeout=time_limit_s)
-    except subprocess.TimeoutExpired:
-        return None
-    finally:
-        with contextlib.suppress(ProcessLookupError, PermissionError):
-            os.killpg(proc.pid, signal.SIGKILL)
-        proc.wait()
-
-
 def _recheck(evidence: Path, root: Path, ids: list[str] | None, time_limit_s: float
              ) -> tuple[list[Any], set[str]]:
     """Check every chosen record's command first (one that cageverify does not run stops
@@ -261,7 +234,7 @@ def _recheck(evidence: Path, root: Path, ids: list[str] | None, time_limit_s: fl
         def run(argv: Sequence[str], cwd: Path, rid: str = rid) -> int:
             # checked again as it is about to run: an earlier re-run may have rewritten the record
             ev.check_recheck(argv, ev.record_path(d, rid), root=root, evidence_dir=d)
-            rc = run_limited(argv, cwd, time_limit_s)
+            rc = builder.run_limited(argv, cwd, time_limit_s)
             if rc is None:
                 cut.add(rid)
                 return -int(signal.SIGKILL)
