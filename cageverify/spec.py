@@ -31,15 +31,16 @@ import enum
 import functools
 import hashlib
 import json
+import os
 import re
-import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass
 from fractions import Fraction
 from pathlib import Path
 from typing import Any
 
-from cageverify.errors import SpecError
+from cageverify.errors import InputError, SpecError
+from cageverify.io import check_decimal_size, decode_text, loads_toml, printable, read_bytes
 
 BUNDLED_DEFAULT = "kuutti2021"
 _BUNDLED_DIR = Path(__file__).parent / "specs"
@@ -147,6 +148,16 @@ def parse_number(raw: object, source: str, field: str) -> Fraction:
     return _representable(_parse_number(raw, source, field), source, field)
 
 
+def _sized(text: str, source: str, field: str) -> str:
+    """``text`` if its digits and exponent are small enough to make exact at once
+    (``Fraction("1e999999999")`` alone takes minutes), else a SpecError."""
+    try:
+        check_decimal_size(text, source, field)
+    except InputError as e:
+        raise SpecError(source, field, e.problem) from None
+    return text
+
+
 def _parse_number(raw: object, source: str, field: str) -> Fraction:
     """An exact rational from a TOML value, or a :class:`SpecError` naming the field."""
     if isinstance(raw, bool):  # bool is an int subclass: reject before the int branch
@@ -157,25 +168,35 @@ def _parse_number(raw: object, source: str, field: str) -> Fraction:
         text = str(raw).replace("_", "")
         if not _DECIMAL.fullmatch(text):
             raise SpecError(source, field, f"non-finite number {raw!s} is not allowed")
-        return Fraction(text)
+        return Fraction(_sized(text, source, field))
     if isinstance(raw, str):
         text = raw.strip()
         m = _FRACTION.fullmatch(text)
         if m:
-            num, den = int(m.group(1)), int(m.group(2))
+            num, den = (int(_sized(g, source, field)) for g in m.groups())
             if den == 0:
-                raise SpecError(source, field, f"fraction {raw!r} has a zero denominator")
+                raise SpecError(source, field, f"fraction {printable(raw)!r} has a zero denominator")
             return Fraction(num, den)
         if _DECIMAL.fullmatch(text):
-            return Fraction(text)
+            return Fraction(_sized(text, source, field))
         lowered = text.lower().lstrip("+-")
         if lowered in {"nan", "inf", "infinity"}:
             raise SpecError(source, field, f"non-finite number {raw!r} is not allowed")
-        raise SpecError(source, field, f"{raw!r} is not a number (write a decimal or a fraction like \"-5/6\")")
+        raise SpecError(source, field, f"{printable(raw[:80])!r} is not a number (write a decimal or a fraction "
+                                       "like \"-5/6\")")
     raise SpecError(source, field, f"expected a number, got {_kind(raw)}")
 
 
 # ---------------------------------------------------------------- reading
+
+#: limits on what a spec may hold, far above any cage a person writes (the paper's has 2
+#: cages of 3 segments; `repair` at its finest knot step writes 3,000) and low enough that
+#: reading and proving a spec at the limit is a matter of seconds, not hours
+MAX_SPEC_BYTES = 2**20
+MAX_CAGES = 32
+MAX_SEGMENTS = 4096
+MAX_NAME_CHARS = 128
+MAX_DESCRIPTION_CHARS = 16_384
 
 _TOP_KEYS = {"name", "description", "cage"}
 _CAGE_KEYS = {"name", "metric", "above", "segments"}
@@ -195,11 +216,19 @@ def _check_keys(table: Mapping[str, Any], allowed: set[str], required: set[str],
             raise SpecError(source, f"{prefix}{key}", "missing required key")
 
 
-def _string(raw: object, source: str, field: str) -> str:
+def _string(raw: object, source: str, field: str, *, max_len: int = MAX_NAME_CHARS) -> str:
+    """A name: a non-empty string of at most ``max_len`` printable characters (no ESC, NUL,
+    newline or right-to-left override: a name is printed to terminals and into reports)."""
     if not isinstance(raw, str) or isinstance(raw, _FloatLiteral):
         raise SpecError(source, field, f"expected a string, got {_kind(raw)}")
     if not raw.strip():
         raise SpecError(source, field, "must not be empty")
+    if len(raw) > max_len:
+        raise SpecError(source, field, f"{len(raw)} characters, more than the {max_len} allowed")
+    bad = next((c for c in raw if not c.isprintable()), None)
+    if bad is not None:
+        raise SpecError(source, field, f"contains the control or formatting character U+{ord(bad):04X} "
+                                       f"({printable(raw[:60])!r})")
     return raw
 
 
@@ -232,6 +261,9 @@ def _parse_cage(raw: object, source: str, where: str) -> Cage:
         raise SpecError(source, f"{where}.segments", f"expected an array of tables, got {_kind(segs_raw)}")
     if not segs_raw:
         raise SpecError(source, f"{where}.segments", "a cage needs at least one segment")
+    if len(segs_raw) > MAX_SEGMENTS:
+        raise SpecError(source, f"{where}.segments", f"{len(segs_raw)} segments, more than the {MAX_SEGMENTS} "
+                                                     "allowed")
     segments = tuple(_parse_segment(s, source, f"{where}.segments[{i}]") for i, s in enumerate(segs_raw))
     for i in range(1, len(segments)):
         if segments[i].upto <= segments[i - 1].upto:
@@ -248,19 +280,24 @@ def _show(x: Fraction) -> str:
 def loads(text: str, source: str = "<string>", *, sha256: str | None = None) -> CageSpec:
     """Parse spec text. Raises :class:`SpecError` with file, field and problem."""
     try:
-        doc = tomllib.loads(text, parse_float=_FloatLiteral)
-    except tomllib.TOMLDecodeError as err:
-        raise SpecError(source, None, f"not valid TOML: {err}") from None
+        doc = loads_toml(text, source, parse_float=_FloatLiteral)
+    except InputError as err:
+        raise SpecError(source, err.field, err.problem) from None
     _check_keys(doc, _TOP_KEYS, {"name", "cage"}, source, "")
     name = _string(doc["name"], source, "name")
     description = doc.get("description", "")
     if not isinstance(description, str) or isinstance(description, _FloatLiteral):
         raise SpecError(source, "description", f"expected a string, got {_kind(description)}")
+    if len(description) > MAX_DESCRIPTION_CHARS:
+        raise SpecError(source, "description", f"{len(description)} characters, more than the "
+                                               f"{MAX_DESCRIPTION_CHARS} allowed")
     cages_raw = doc["cage"]
     if not isinstance(cages_raw, list):
         raise SpecError(source, "cage", "expected an array of tables ([[cage]])")
     if not cages_raw:
         raise SpecError(source, "cage", "a spec needs at least one cage")
+    if len(cages_raw) > MAX_CAGES:
+        raise SpecError(source, "cage", f"{len(cages_raw)} cages, more than the {MAX_CAGES} allowed")
     cages = tuple(_parse_cage(c, source, f"cage[{i}]") for i, c in enumerate(cages_raw))
     seen: dict[str, int] = {}
     for i, c in enumerate(cages):
@@ -276,13 +313,10 @@ def load(path: str | Path) -> CageSpec:
     """Read a spec file. Raises :class:`SpecError` (never a traceback-worthy error)."""
     p = Path(path)
     try:
-        data = p.read_bytes()
-    except OSError as err:
-        raise SpecError(p, None, f"cannot read file: {err.strerror or err}") from None
-    try:
-        text = data.decode("utf-8")
-    except UnicodeDecodeError as err:
-        raise SpecError(p, None, f"not UTF-8 text (byte {err.start})") from None
+        data = read_bytes(p, max_bytes=MAX_SPEC_BYTES)
+        text = decode_text(data, p)
+    except InputError as err:
+        raise SpecError(err.source, err.field, err.problem) from None
     return loads(text, str(p), sha256=hashlib.sha256(data).hexdigest())
 
 
@@ -302,7 +336,9 @@ def resolve(spec: str | Path | None) -> CageSpec:
     if spec is None:
         return load(bundled_path())
     p = Path(spec)
-    if p.exists():
+    if "\0" in str(spec):
+        raise SpecError(printable(str(spec)), None, "a path cannot hold a NUL character")
+    if os.path.lexists(p):  # a dangling link or a FIFO too: load() names what is wrong with it
         return load(p)
     if isinstance(spec, str) and "/" not in spec and not spec.endswith(".toml"):
         return load(bundled_path(spec))

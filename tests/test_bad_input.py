@@ -213,11 +213,11 @@ def test_cli_unknown_bundled_name(tmp_path: Path) -> None:
 
 
 def test_cli_directory_instead_of_file(tmp_path: Path) -> None:
-    """A directory is reported as unreadable, in one line."""
+    """A directory is reported as a folder where a file belongs, in one line."""
     with pytest.raises(SpecError) as info:
         specmod.load(tmp_path)
-    assert "cannot read" in info.value.problem
-    _assert_one_line_error(("prove", str(tmp_path)), [str(tmp_path), "cannot read"])
+    assert "is a folder, expected a file" in info.value.problem
+    _assert_one_line_error(("prove", str(tmp_path)), [str(tmp_path), "is a folder"])
 
 
 def test_cli_long_path_is_not_wrapped(tmp_path: Path) -> None:
