@@ -242,7 +242,7 @@ def test_bad_scenario_raises_scenario_error(old: str, new: str, field: str | Non
 
 
 def test_load_nonexistent_and_non_utf8(tmp_path: Path) -> None:
-    with pytest.raises(ScenarioError, match="cannot read") as info:
+    with pytest.raises(ScenarioError, match="no such file") as info:
         scenmod.load(tmp_path / "nope.toml")
     assert info.value.field is None
     p = tmp_path / "latin1.toml"
@@ -277,3 +277,37 @@ def test_cli_simulate_nonexistent_scenario(tmp_path: Path) -> None:
     assert proc.returncode == 2
     lines = stderr_lines(proc)
     assert len(lines) == 1 and "nope.toml" in lines[0] and "Traceback" not in proc.stderr
+
+
+@pytest.mark.parametrize("name", ["../../outside", "a/b", "..", "x\x00y", "\x1b[2Jwipe", "evil\u202etxt.exe", "",
+                                  "x" * 129])
+def test_a_scenario_name_that_is_not_one_safe_file_name_is_refused(name: str, tmp_path: Path) -> None:
+    """The name names the scenario's trace file: a name that climbs out of the output folder,
+    holds a separator, a NUL or a control character is refused on the field, never used."""
+    text = VALID.replace('name = "test"', f"name = {json.dumps(name)}")
+    assert text != VALID
+    with pytest.raises(ScenarioError) as info:
+        scenmod.loads(text, "s.toml")
+    assert info.value.field == "name"
+
+
+def test_cli_simulate_never_writes_outside_its_output_folder(tmp_path: Path) -> None:
+    """`name = "../../outside"` wrote ../../outside.parquet beside -o; now exit 2 and nothing written."""
+    work = tmp_path / "a" / "b"
+    work.mkdir(parents=True)
+    path = work / "evil.toml"
+    path.write_text(VALID.replace('name = "test"', 'name = "../../outside"'))
+    proc = run_cli("simulate", "--scenario", path, "--out", work / "traces")
+    assert proc.returncode == 2, proc.stderr
+    lines = stderr_lines(proc)
+    assert len(lines) == 1 and "name" in lines[0] and "evil.toml" in lines[0], lines
+    assert not list(tmp_path.rglob("*.parquet"))
+
+
+def test_rollout_refuses_a_trace_name_that_is_not_a_file_name(tmp_path: Path) -> None:
+    """A Scenario built in code goes through the same check where its name becomes a path."""
+    base = scenmod.loads(VALID, "s.toml")
+    evil = dataclasses.replace(base, name="../escape")
+    with pytest.raises(InputError, match="cannot name a file"):
+        rollout(IDMPolicy(), scenarios=[evil], trace_dir=tmp_path / "t")
+    assert not (tmp_path / "escape.parquet").exists()

@@ -12,6 +12,7 @@ from typing import Any
 
 import numpy as np
 
+from cageverify.io import safe_component
 from cageverify.sim.policies import Policy
 from cageverify.sim.scenario import Scenario
 from cageverify.sim.vector import SimConfig, VectorFollowing
@@ -95,7 +96,7 @@ def rollout(policy: Policy, *, seeds: Sequence[int] | None = None, scenarios: Se
                 "vehicle": env.cfg.vehicle.to_json(),
                 "lead": asdict(env.cfg.lead),
             }
-            writers[i] = TraceWriter(tdir / f"{label}.parquet", names, meta)
+            writers[i] = TraceWriter(tdir / f"{safe_component(label, None, 'trace name')}.parquet", names, meta)
     cols = [*FLOAT_COLUMNS, *[f"cage_{c}" for c in names], *BOOL_COLUMNS]
     buf = {c: np.empty((n, CHUNK), dtype=bool if c in BOOL_COLUMNS else np.float64) for c in cols}
     buf["step"] = np.empty((n, CHUNK), dtype=np.int64)

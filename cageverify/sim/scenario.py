@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import json
 import math
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -37,6 +36,7 @@ from typing import Any
 import numpy as np
 
 from cageverify.errors import InputError
+from cageverify.io import loads_toml, read_text, safe_component
 
 
 class ScenarioError(InputError):
@@ -114,18 +114,28 @@ def _accel(raw: Any, friction: Any, source: str) -> float:
     return _num(raw, source, "initial.a_host_mps2", lo=-lim, hi=lim)
 
 
+#: the most a scenario file may be and the most points of its lead profile (one a step of a
+#: 24-hour scenario at 25 Hz would be 2.16 million: a profile is a handful of knots)
+MAX_SCENARIO_BYTES = 4 * 2**20
+MAX_POINTS = 100_000
+
+
 def loads(text: str, source: str = "<scenario>") -> Scenario:
     try:
-        doc = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as err:
-        raise ScenarioError(source, None, f"not valid TOML: {err}") from None
+        doc = loads_toml(text, source)
+    except InputError as err:
+        raise ScenarioError(source, err.field, err.problem) from None
     _keys(doc, {"name", "description", "duration_s", "friction", "initial", "lead"},
           {"name", "duration_s", "friction", "initial", "lead"}, source, "")
-    if not isinstance(doc["name"], str) or not doc["name"].strip():
-        raise ScenarioError(source, "name", "expected a non-empty string")
+    try:  # the name names the scenario's trace file: it must be one safe path component
+        safe_component(doc["name"], source, "name")
+    except InputError as err:
+        raise ScenarioError(source, "name", err.problem) from None
     desc = doc.get("description", "")
     if not isinstance(desc, str):
         raise ScenarioError(source, "description", "expected a string")
+    if len(desc) > 16_384 or any(not c.isprintable() and c not in "\n\t" for c in desc):
+        raise ScenarioError(source, "description", "at most 16,384 printable characters (newlines and tabs allowed)")
     init, lead = doc["initial"], doc["lead"]
     _keys(init, {"gap_m", "v_host_mps", "v_lead_mps", "a_host_mps2"}, {"gap_m", "v_host_mps", "v_lead_mps"},
           source, "initial")
@@ -135,6 +145,8 @@ def loads(text: str, source: str = "<scenario>") -> Scenario:
     pts = lead["points"]
     if not isinstance(pts, list) or not pts:
         raise ScenarioError(source, "lead.points", "expected a non-empty array of { t_s, value }")
+    if len(pts) > MAX_POINTS:
+        raise ScenarioError(source, "lead.points", f"{len(pts)} points, more than the {MAX_POINTS} allowed")
     times: list[float] = []
     values: list[float] = []
     for i, p in enumerate(pts):
@@ -162,9 +174,7 @@ def loads(text: str, source: str = "<scenario>") -> Scenario:
 def load(path: str | Path) -> Scenario:
     p = Path(path)
     try:
-        text = p.read_text(encoding="utf-8")
-    except OSError as err:
-        raise ScenarioError(p, None, f"cannot read file: {err.strerror or err}") from None
-    except UnicodeDecodeError:
-        raise ScenarioError(p, None, "not UTF-8 text") from None
+        text = read_text(p, max_bytes=MAX_SCENARIO_BYTES)
+    except InputError as err:
+        raise ScenarioError(err.source, err.field, err.problem) from None
     return loads(text, str(p))
