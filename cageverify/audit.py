@@ -45,10 +45,11 @@ import pyarrow.parquet as pq
 
 from cageverify import rules, runtime
 from cageverify.errors import InputError
+from cageverify.io import check_regular_file
 from cageverify.ops import NumpyOps
 from cageverify.sim.dynamics import VehicleParams
 from cageverify.spec import CageSpec, Metric, SpecError, loads
-from cageverify.trace import BOOL_COLUMNS, FLOAT_COLUMNS, STATE_COLUMNS, read_meta
+from cageverify.trace import BOOL_COLUMNS, FLOAT_COLUMNS, MAX_TRACE_BYTES, STATE_COLUMNS, read_meta
 
 KIN_TOL = 1e-6
 LOG_RTOL = 1e-9
@@ -99,6 +100,10 @@ def _json_float(x: float) -> float | str:
 
 
 def _open(path: Path) -> pq.ParquetFile:
+    try:  # a FIFO would block the Parquet reader, a folder or a dangling link confuse it
+        check_regular_file(path, max_bytes=MAX_TRACE_BYTES)
+    except InputError as err:
+        raise TraceError(err.source, err.field, err.problem) from None
     try:
         return pq.ParquetFile(path)
     except FileNotFoundError:
@@ -183,6 +188,8 @@ def audit(path: str | Path, spec: CageSpec | None = None, *, chunk_rows: int = 1
     pf = _open(path)
     try:
         meta = read_meta(path)
+    except InputError as err:
+        raise TraceError(err.source, err.field or "metadata", err.problem) from None
     except (ValueError, pa.ArrowException) as err:
         raise TraceError(path, "metadata", f"unreadable cageverify metadata ({_short(err)})") from None
     if not isinstance(meta, dict):
