@@ -11,6 +11,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import os
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -19,7 +20,8 @@ from typing import Any
 import z3
 
 from cageverify import __version__
-from cageverify.io import atomic_write_text
+from cageverify.errors import InputError
+from cageverify.io import atomic_write_text, load_json, printable, read_text
 from cageverify.prover.engine import (
     DEFAULT_CVC5_RLIMIT,
     DEFAULT_GUARD_S,
@@ -130,15 +132,21 @@ def write_ledger(report: ProofReport, spec: CageSpec, directory: Path) -> Path:
 
     Timings are left out (they vary from run to run); each obligation carries
     the SHA-256 of its SMT-LIB file so a reviewer can tie verdict to query.
+
+    The ledger is written as a whole or not at all: the new ``ledger.json`` and
+    ``smtlib/`` are written into ``DIR/.ledger-pending/`` first, marked complete,
+    then moved into place (:func:`recover_ledger` finishes a move a kill cut short,
+    and drops a pending ledger that was never completed).
     """
     directory = Path(directory)
-    smt_dir = directory / "smtlib"
+    recover_ledger(directory)
+    pending = directory / PENDING
     header = smtlib_header(spec)
     entries = []
     by_id = {q.id: q for q in catalogue(spec)}
     for r in report.results:
         text = to_smtlib(by_id[r.id], header)
-        atomic_write_text(smt_dir / f"{r.id}.smt2", text)
+        atomic_write_text(pending / "smtlib" / f"{r.id}.smt2", text)
         entry = r.to_json(with_seconds=False)
         entry["smtlib"] = f"smtlib/{r.id}.smt2"
         entry["smtlib_sha256"] = hashlib.sha256(text.encode()).hexdigest()
@@ -146,9 +154,39 @@ def write_ledger(report: ProofReport, spec: CageSpec, directory: Path) -> Path:
     doc = report.to_json(with_seconds=False)
     doc["results"] = entries
     doc["tool"] = {"cageverify": __version__, "z3": z3.get_version_string()}
-    path = directory / "ledger.json"
-    atomic_write_text(path, json.dumps(doc, indent=2, sort_keys=False) + "\n")
-    return path
+    atomic_write_text(pending / "ledger.json", json.dumps(doc, indent=2, sort_keys=False) + "\n")
+    atomic_write_text(pending / "COMPLETE", "")
+    recover_ledger(directory)
+    return directory / "ledger.json"
+
+
+#: where a ledger is assembled before it replaces the old one
+PENDING = ".ledger-pending"
+
+
+def recover_ledger(directory: Path) -> None:
+    """Bring a ledger folder to a whole state after an interrupted :func:`write_ledger`:
+    a pending ledger marked complete is moved into place (each step can be redone), one
+    not complete is dropped (the old ledger was never touched)."""
+    import shutil
+
+    directory = Path(directory)
+    pending = directory / PENDING
+    if not pending.is_dir():
+        return
+    if not (pending / "COMPLETE").is_file():
+        shutil.rmtree(pending)
+        return
+    if (pending / "smtlib").is_dir():
+        if (directory / "smtlib").exists():
+            old = pending / "old-smtlib"
+            if old.exists():
+                shutil.rmtree(old)
+            os.replace(directory / "smtlib", old)
+        os.replace(pending / "smtlib", directory / "smtlib")
+    if (pending / "ledger.json").is_file():
+        os.replace(pending / "ledger.json", directory / "ledger.json")
+    shutil.rmtree(pending)
 
 
 def strip_cross_check(report: ProofReport) -> ProofReport:
@@ -183,32 +221,40 @@ def check_ledger(directory: Path, *, solvers: tuple[str, ...] = ("z3", "cvc5"),
     answers must match the recorded verdict. Each file gets a fresh context and
     a work budget per solver (``rlimit`` z3 units, ``cvc5_rlimit`` cvc5 units);
     ``guard_s`` is only the outer wall-clock guard."""
-    from cageverify.errors import InputError
-
     directory = Path(directory)
+    if not directory.is_dir():
+        raise InputError(directory, None, "not a ledger folder (expected a folder with ledger.json)")
+    if (directory / PENDING).exists():
+        raise InputError(directory / PENDING, None, "an interrupted `cageverify prove --ledger` left a pending "
+                                                    "ledger here: rerun it (it completes or drops the pending one)")
     path = directory / "ledger.json"
-    try:
-        doc = json.loads(path.read_text())
-        entries = doc["results"]
-    except (OSError, ValueError, KeyError, TypeError) as err:
-        raise InputError(path, None, f"not a readable verdict ledger ({err})") from None
+    doc = load_json(path, max_bytes=MAX_LEDGER_BYTES)
+    entries = doc.get("results") if isinstance(doc, dict) else None
+    if not isinstance(entries, list):
+        raise InputError(path, "results", "not a verdict ledger: expected an object with a results array")
+    if len(entries) > MAX_LEDGER_ENTRIES:
+        raise InputError(path, "results", f"{len(entries)} entries, more than the {MAX_LEDGER_ENTRIES} accepted")
     out = []
     for i, e in enumerate(entries):
-        try:
-            oid, verdict, rel, digest = e["id"], e["verdict"], e["smtlib"], e["smtlib_sha256"]
-        except (KeyError, TypeError):
-            raise InputError(path, f"results[{i}]", "missing id, verdict, smtlib or smtlib_sha256") from None
+        oid, verdict, rel, digest = _ledger_entry(e, path, f"results[{i}]")
         problems: list[str] = []
         expected = _EXPECTED.get(verdict, ("?", "?"))
         if verdict not in _EXPECTED:
-            problems.append(f"verdict {verdict!r} is not re-checkable")
+            problems.append(f"verdict {printable(verdict)!r} is not re-checkable")
         try:
-            text = (directory / rel).read_text()
-        except OSError as err:
-            out.append(LedgerCheck(oid, verdict, expected, {}, (f"cannot read {rel}: {err.strerror}",)))
+            text = read_text(_inside(directory, rel, path, f"results[{i}].smtlib"), max_bytes=MAX_SMT2_BYTES)
+        except InputError as err:
+            if err.field is not None and err.field.startswith("results["):
+                raise
+            out.append(LedgerCheck(oid, verdict, expected, {}, (f"cannot read {rel}: {err.problem}",)))
             continue
         if hashlib.sha256(text.encode()).hexdigest() != digest:
             problems.append(f"{rel} does not match its recorded SHA-256")
+        if not _smtlib_shape_ok(text):
+            out.append(LedgerCheck(oid, verdict, expected, {}, (*problems, f"{rel} is not an SMT-LIB script "
+                                   f"cageverify writes (a (set-logic ...), balanced parentheses at most "
+                                   f"{MAX_SMT2_DEPTH} deep)")))
+            continue
         answers: dict[str, tuple[str, str] | str] = {}
         count: int | None = None
         reproducible = True
@@ -223,9 +269,10 @@ def check_ledger(directory: Path, *, solvers: tuple[str, ...] = ("z3", "cvc5"),
                     why: list[str] = []
                     got = cross_check(text, oid, cvc5_rlimit, guard_s, explain=why)
                     problems += [f"cvc5: unknown at {w}" for w in why]
-            except RuntimeError as err:
-                answers[solver] = str(err)
-                problems.append(f"{solver} failed: {err}")
+            except (RuntimeError, z3.Z3Exception) as err:  # e.g. a file the solver cannot parse
+                why_failed = printable(str(err.value if isinstance(err, z3.Z3Exception) else err))[:300]
+                answers[solver] = why_failed
+                problems.append(f"{solver} failed: {why_failed}")
                 continue
             answers[solver] = got
             if got != expected:
@@ -233,6 +280,62 @@ def check_ledger(directory: Path, *, solvers: tuple[str, ...] = ("z3", "cvc5"),
                                 f"{expected[0]}, {expected[1]}")
         out.append(LedgerCheck(oid, verdict, expected, answers, tuple(problems), count, reproducible))
     return out
+
+
+#: limits on a ledger read back (the bundled one: 14 entries, files of 4 kB, 16 deep)
+MAX_LEDGER_BYTES = 16 * 2**20
+MAX_LEDGER_ENTRIES = 10_000
+MAX_SMT2_BYTES = 4 * 2**20
+MAX_SMT2_DEPTH = 1_000
+
+
+def _ledger_entry(e: object, path: Path, where: str) -> tuple[str, str, str, str]:
+    if not isinstance(e, dict):
+        raise InputError(path, where, f"expected an object, got {type(e).__name__}")
+    vals = []
+    for key in ("id", "verdict", "smtlib", "smtlib_sha256"):
+        v = e.get(key)
+        if not isinstance(v, str) or not v or len(v) > 512:
+            raise InputError(path, f"{where}.{key}", "missing, or not a non-empty string")
+        vals.append(v)
+    return vals[0], vals[1], vals[2], vals[3]
+
+
+def _inside(directory: Path, rel: str, path: Path, field: str) -> Path:
+    """``directory / rel`` if ``rel`` is a relative path that stays inside the ledger folder
+    (no absolute path, no ``..``, no link out of it), else an InputError on the field."""
+    p = Path(rel)
+    if "\0" in rel or p.is_absolute() or ".." in p.parts:
+        raise InputError(path, field, f"{printable(rel)!r} is not a path inside the ledger folder")
+    full = directory / p
+    try:
+        full.resolve().relative_to(directory.resolve())
+    except ValueError:
+        raise InputError(path, field, f"{printable(rel)!r} leads out of the ledger folder") from None
+    return full
+
+
+def _smtlib_shape_ok(text: str) -> bool:
+    """A (set-logic ...) and parentheses balanced and at most MAX_SMT2_DEPTH deep (outside
+    strings, quoted symbols and comments): what cageverify writes, and what the parsers take safely."""
+    if "(set-logic" not in text:
+        return False
+    depth, quote = 0, ""
+    for c in text:
+        if quote:
+            if c == quote or (quote == ";" and c == "\n"):
+                quote = ""
+        elif c in "\"|;":  # a string, a quoted symbol, a comment (to the end of its line)
+            quote = c
+        elif c == "(":
+            depth += 1
+            if depth > MAX_SMT2_DEPTH:
+                return False
+        elif c == ")":
+            depth -= 1
+            if depth < 0:
+                return False
+    return depth == 0 and quote in ("", ";")
 
 
 @dataclass(frozen=True)
