@@ -1802,15 +1802,24 @@ def write_counterexample(cex: Counterexample, folder: str | Path) -> dict[str, P
 
 def load_counterexample(folder: str | Path) -> tuple[Scenario, np.ndarray]:
     """The scenario and actions written by :func:`write_counterexample`."""
+    from cageverify.errors import InputError
+    from cageverify.io import read_bytes
     from cageverify.sim import scenario as scenmod
 
     d = Path(folder)
     scn = scenmod.load(d / "scenario.toml")
-    try:
-        actions = np.load(d / "actions.npy", allow_pickle=False)
-    except (OSError, ValueError) as err:
-        raise BmcInputError(d / "actions.npy", None, f"cannot read the actions: {err}") from None
-    return scn, np.asarray(actions, dtype=np.float64).reshape(-1)
+    try:  # untrusted: a regular file of bounded size (a FIFO would block np.load), no pickle
+        actions = np.load(io.BytesIO(read_bytes(d / "actions.npy", max_bytes=64 * 2**20)), allow_pickle=False)
+    except InputError as err:
+        raise BmcInputError(err.source, err.field, err.problem) from None
+    except (OSError, ValueError, EOFError) as err:
+        raise BmcInputError(d / "actions.npy", None, f"cannot read the actions: {str(err)[:160]}") from None
+    if not isinstance(actions, np.ndarray) or actions.dtype.kind not in "fiu" or actions.size > 10**6:
+        raise BmcInputError(d / "actions.npy", None, "expected an array of at most 10^6 numbers")
+    actions = np.asarray(actions, dtype=np.float64).reshape(-1)
+    if not np.all(np.isfinite(actions)):
+        raise BmcInputError(d / "actions.npy", None, "the actions must be finite numbers")
+    return scn, actions
 
 
 @dataclass(frozen=True)

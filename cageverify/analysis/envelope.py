@@ -52,7 +52,15 @@ from cageverify.analysis.bmc import (
     check_friction,
     write_counterexample,
 )
-from cageverify.io import atomic_write_text, package_digest
+from cageverify.errors import InputError
+from cageverify.io import (
+    atomic_write_text,
+    die_with_parent,
+    load_json,
+    loads_json,
+    package_digest,
+    read_text,
+)
 from cageverify.prover.engine import Verdict
 from cageverify.sim.dynamics import VehicleParams
 from cageverify.spec import CageSpec
@@ -316,22 +324,28 @@ def run_envelope(spec: CageSpec, *, grid: EnvelopeGrid | None = None, config: Bm
     total = len(params_list)
     if use_cache and final.is_file():
         try:
-            doc = json.loads(final.read_text(encoding="utf-8"))
+            doc = load_json(final, max_bytes=256 * 2**20, allow_nan=True)
             if doc.get("digest") == digest:
                 res = EnvelopeResult.from_json(doc, cached=True, out_dir=None if out is None else str(out))
                 if progress is not None:
                     progress(total, total)
                 return _finish(res, out, cex_root, write_cells=True)
-        except (OSError, ValueError, KeyError, TypeError):
+        except (InputError, OSError, ValueError, KeyError, TypeError, AttributeError):
             log.warning("ignoring an unreadable cache file %s", final)
     done: dict[int, EnvelopeCell] = {}
     if use_cache and partial.is_file():
-        for line in partial.read_text(encoding="utf-8").splitlines():
+        try:
+            lines = read_text(partial, max_bytes=256 * 2**20).splitlines()
+        except InputError:
+            log.warning("ignoring an unreadable partial log %s", partial)
+            lines = []
+        for line in lines:
             try:
-                cell = EnvelopeCell.from_json(json.loads(line))
-            except (ValueError, KeyError, TypeError):
+                cell = EnvelopeCell.from_json(loads_json(line, partial, allow_nan=True))
+            except (InputError, ValueError, KeyError, TypeError, AttributeError):
                 continue
-            done[cell.index] = cell
+            if 0 <= cell.index < total:
+                done[cell.index] = cell
     todo = [(i, c) for i, c in enumerate(params_list) if i not in done]
     if progress is not None:
         progress(len(done), total)
@@ -357,7 +371,8 @@ def run_envelope(spec: CageSpec, *, grid: EnvelopeGrid | None = None, config: Bm
             # compiled kernels run no threads of their own here), spawn elsewhere
             methods = multiprocessing.get_all_start_methods()
             ctx = multiprocessing.get_context("fork" if "fork" in methods else "spawn")
-            with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as pool:
+            with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=die_with_parent,
+                                     initargs=(os.getpid(),)) as pool:  # no worker outlives a killed run
                 futs = [pool.submit(_worker, (spec, g, cfg, p, b, cex_root)) for b in batches]
                 for f in as_completed(futs):
                     record(f.result())

@@ -76,11 +76,19 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pyarrow as pa
 import pyarrow.parquet as pq
 
 from cageverify import rules
 from cageverify.errors import InputError, InternalError
-from cageverify.io import atomic_write_bytes, atomic_write_text
+from cageverify.io import (
+    atomic_write_bytes,
+    atomic_write_text,
+    load_json,
+    printable,
+    read_bytes,
+    safe_component,
+)
 from cageverify.ops import NumpyOps
 from cageverify.sim.lead import LeadParams, governor
 from cageverify.sim.policies import Policy, ReplayPolicy
@@ -492,8 +500,90 @@ class ReplayReport:
 
 
 def _read_trace(path: Path) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-    table = pq.read_table(path)
-    return {c: table.column(c).to_numpy() for c in table.column_names}, read_meta(path)
+    meta = read_meta(path)  # first: it refuses what is not a regular trace file of a sane size
+    try:
+        table = pq.read_table(path)
+    except (OSError, ValueError, pa.ArrowException) as err:
+        raise InputError(path, None, f"not a readable Parquet trace ({str(err).strip()[:160]})") from None
+    missing = [c for c in ("step", "action", "collision") if c not in table.column_names]
+    if missing:
+        raise InputError(path, None, f"not a cageverify trace: no column {', '.join(missing)}")
+    return {c: table.column(c).to_numpy() for c in table.column_names}, meta
+
+
+#: a case's files are small (1,500 steps: 12 kB of actions, a 60 kB trace)
+MAX_CASE_FILE_BYTES = 64 * 2**20
+MAX_EPISODE_STEPS = 10**6
+
+
+def read_case(folder: Path) -> dict[str, Any]:
+    """A saved case's ``case.json``, checked field by field as untrusted input: its files
+    must be plain names inside the case folder and match their recorded SHA-256, its spec
+    a bundled one, its numbers of the right type and range. An InputError names the field."""
+    src = folder / "case.json"
+    case = load_json(src, max_bytes=2**20)
+    if not isinstance(case, dict):
+        raise InputError(src, None, f"expected a JSON object, got {type(case).__name__}")
+
+    def get(key: str, kind: type | tuple[type, ...], where: str | None = None) -> Any:
+        table = case if where is None else case.get(where)
+        name = key if where is None else f"{where}.{key}"
+        if not isinstance(table, dict):
+            raise InputError(src, where, "missing, or not an object")
+        v = table.get(key)
+        if not isinstance(v, kind) or (isinstance(v, bool) and kind is not bool):
+            raise InputError(src, name, "missing, or of the wrong type")
+        return v
+
+    files = {k: get(k, str, "files") for k in ("scenario", "actions", "trace")}
+    for k, name in files.items():
+        safe_component(name, src, f"files.{k}")
+    digests = case.get("sha256")
+    if digests is not None:
+        if not isinstance(digests, dict):
+            raise InputError(src, "sha256", "not an object")
+        for name in files.values():
+            want = digests.get(name)
+            if want is None:
+                continue
+            got = hashlib.sha256(read_bytes(folder / name, max_bytes=MAX_CASE_FILE_BYTES)).hexdigest()
+            if got != want:
+                raise InputError(folder / name, None, f"does not match its SHA-256 in case.json "
+                                                      f"({got[:12]}, recorded {str(want)[:12]})")
+    spec_name = get("name", str, "spec")
+    safe_component(spec_name, src, "spec.name")  # a bundled spec's name, never a path
+    get("sha256", str, "spec")
+    steps = get("episode_steps", int)
+    if not 1 <= steps <= MAX_EPISODE_STEPS:
+        raise InputError(src, "episode_steps", f"must be in [1, {MAX_EPISODE_STEPS}], got {steps}")
+    get("cage_enabled", bool)
+    speed = get("speed_range", str)
+    if speed not in SPEED_RANGES:
+        raise InputError(src, "speed_range", f"unknown speed range {printable(speed)[:40]!r} "
+                                             f"(allowed: {', '.join(SPEED_RANGES)})")
+    get("kind", str)
+    ref = case.get("policy", {}).get("ref") if isinstance(case.get("policy"), dict) else None
+    if "policy" in case and not isinstance(case["policy"], dict):
+        raise InputError(src, "policy", "not an object")
+    if ref is not None and (not isinstance(ref, str) or len(ref) > 4096 or "\0" in ref):
+        raise InputError(src, "policy.ref", "not a policy reference (a string)")
+    case.setdefault("policy", {})
+    return case
+
+
+def _read_actions(path: Path, steps: int) -> np.ndarray:
+    """The recorded actions: a 1-D array of at most ``steps`` finite numbers in [-1, 1]."""
+    data = read_bytes(path, max_bytes=MAX_CASE_FILE_BYTES)
+    try:
+        actions = np.load(io.BytesIO(data), allow_pickle=False)
+    except (ValueError, OSError, EOFError) as err:
+        raise InputError(path, None, f"not a NumPy array file ({str(err)[:120]})") from None
+    if not isinstance(actions, np.ndarray) or actions.ndim != 1 or actions.dtype.kind not in "fiu":
+        raise InputError(path, None, "expected a 1-D array of numbers")
+    actions = actions.astype(np.float64)
+    if actions.size > steps or not np.all(np.isfinite(actions)) or np.any(np.abs(actions) > 1):
+        raise InputError(path, None, f"expected at most {steps} finite actions in [-1, 1]")
+    return actions
 
 
 def _first_difference(a: dict[str, np.ndarray], b: dict[str, np.ndarray], fa: dict[str, Any],
@@ -534,17 +624,14 @@ def replay_case(path: str | Path, *, policy: Policy | None = None, check_policy:
     report says whether its trace matches too.
     """
     folder = _case_dir(path)
-    try:
-        case = json.loads((folder / "case.json").read_text(encoding="utf-8"))
-    except (OSError, ValueError) as err:
-        raise InputError(folder / "case.json", None, f"cannot read the case: {err}") from None
+    case = read_case(folder)
     scn = load_scenario(folder / case["files"]["scenario"])
-    actions = np.load(folder / case["files"]["actions"], allow_pickle=False)
+    actions = _read_actions(folder / case["files"]["actions"], case["episode_steps"])
     saved, saved_meta = _read_trace(folder / case["files"]["trace"])
     spec = resolve_spec(case["spec"]["name"])
     if spec.sha256 != case["spec"]["sha256"]:
         raise InputError(folder / "case.json", "spec.sha256", "the bundled spec is not the one the case ran with")
-    cfg = AdversaryConfig(episode_steps=int(case["episode_steps"]), cage_enabled=bool(case["cage_enabled"]),
+    cfg = AdversaryConfig(episode_steps=case["episode_steps"], cage_enabled=case["cage_enabled"],
                           spec=case["spec"]["name"])  # the scenario carries the initial state and the lead
     sim = sim_config(cfg, case["speed_range"])
 
