@@ -178,3 +178,28 @@ def test_shipped_a2c_follower_loads_and_drives() -> None:
     sess = ort.InferenceSession(str(SHIPPED / "policy" / "policy.onnx"))
     theirs = sess.run(None, {"obs": np.repeat(obs[:, None, :], int(card["window"]), axis=1)})[0][:, -1]
     np.testing.assert_allclose(ours, theirs, atol=1e-5)
+
+
+@pytest.mark.parametrize(("line", "field"), [
+    ("hidden = 1_000_000_000", "hidden"), ("num_envs = 100000", "num_envs"),
+    ("total_env_steps = 1_000_000_000_000", "total_env_steps"), ('name = "../../outside"', "name"),
+    ("[a2c]\nn_steps = 10_000_000", "a2c.n_steps"),
+])
+def test_a_follower_config_asking_for_too_much_is_refused_naming_the_field(
+        tmp_path: Path, line: str, field: str) -> None:
+    """Sizes that would ask for many GB (or a name that climbs out of the run folder) are one
+    ConfigError on the field, before anything is allocated."""
+    from cageverify.train.a2c import load_config
+    from cageverify.train.config import ConfigError
+
+    p = tmp_path / "cfg.toml"
+    p.write_text(line + "\n")
+    with pytest.raises(ConfigError) as info:
+        load_config(p)
+    assert info.value.field == field, info.value.line()
+
+
+def test_the_shipped_follower_config_is_within_the_limits() -> None:
+    from cageverify.train.a2c import load_config
+
+    load_config(ROOT / "training" / "a2c.toml")

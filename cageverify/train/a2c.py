@@ -63,11 +63,12 @@ import numpy as np
 import torch
 from torch import nn
 
-from cageverify.io import atomic_write_text
+from cageverify.errors import InputError
+from cageverify.io import atomic_write_text, safe_component
 from cageverify.sim.loop import RewardParams
 from cageverify.sim.vector import SimConfig, VectorFollowing
 from cageverify.spec import resolve as resolve_spec
-from cageverify.train.config import ConfigError, TrainConfig, read_toml
+from cageverify.train.config import ConfigError, ConfigValueError, TrainConfig, read_toml
 from cageverify.train.export import export_policy, sha256_bytes
 from cageverify.train.nets import OBS_SCALE, Actor
 
@@ -384,14 +385,37 @@ def _typed(p: Path, where: str, cls: type, doc: dict[str, Any]) -> dict[str, Any
     return out
 
 
+#: the most a follower config file may ask for (Table 1 and the paper's budget beside each):
+#: far above any run here, low enough that no file asks for many GB or years of compute
+FOLLOWER_LIMITS: dict[str, tuple[int, str]] = {
+    "hidden": (256, "Table 1: 50"), "lstm_units": (256, "Table 1: 16"), "seq_len": (64, "ours: 8"),
+    "num_envs": (256, "ours: 16"), "episode_steps": (90_000, "the paper: 7,500"),
+    "total_env_steps": (10**9, "ours: 2e6"), "a2c.n_steps": (100_000, "ours: 16"),
+}
+
+
+def _check_follower(cfg: FollowerConfig) -> None:
+    safe_component(cfg.name, None, "name")  # it may name the run's folder
+    for f, (hi, ours) in FOLLOWER_LIMITS.items():
+        value = getattr(cfg.a2c, f[4:]) if f.startswith("a2c.") else getattr(cfg, f)
+        if value > hi:
+            raise ConfigValueError(f, f"must be at most {hi:,} ({ours}), got {value:.3g}")
+
+
 def load_config(path: str | Path, **overrides: Any) -> FollowerConfig:
-    """A follower config from TOML (fields of :class:`FollowerConfig`, ``[a2c]`` of :class:`A2CConfig`)."""
+    """A follower config from TOML (fields of :class:`FollowerConfig`, ``[a2c]`` of :class:`A2CConfig`),
+    every field range-checked, sizes within :data:`FOLLOWER_LIMITS`."""
     p = Path(path)
     doc = read_toml(p)
     try:
         values = _typed(p, "", FollowerConfig, doc)
-        cfg = FollowerConfig(**values)
-        return replace(cfg, **{k: v for k, v in overrides.items() if v is not None})
+        cfg = replace(FollowerConfig(**values), **{k: v for k, v in overrides.items() if v is not None})
+        _check_follower(cfg)
+        return cfg
+    except ConfigValueError as err:
+        raise ConfigError(p, err.field, err.problem) from None
+    except InputError as err:
+        raise ConfigError(p, err.field, err.problem) from None
     except ValueError as err:
         raise ConfigError(p, None, str(err)) from None
 
