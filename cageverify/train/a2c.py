@@ -411,6 +411,8 @@ def load_config(path: str | Path, **overrides: Any) -> FollowerConfig:
         values = _typed(p, "", FollowerConfig, doc)
         cfg = replace(FollowerConfig(**values), **{k: v for k, v in overrides.items() if v is not None})
         _check_follower(cfg)
+        if "name" not in values:  # an empty or cut-off file is not the default model by accident
+            raise ConfigValueError("name", "missing required key (a config names its model)")
         return cfg
     except ConfigValueError as err:
         raise ConfigError(p, err.field, err.problem) from None
