@@ -12,7 +12,9 @@ times and peak memory.
 
 from __future__ import annotations
 
+import functools
 import shutil
+import tempfile
 from pathlib import Path
 
 import pytest
@@ -87,12 +89,79 @@ READERS = [
            names="config.json"),
 ]
 
+
+
+def _card(d: Path) -> Path:
+    d.mkdir(parents=True, exist_ok=True)
+    for f in ("acc_linear.card.toml", "acc_linear.onnx"):
+        shutil.copy(REPO / "examples" / "onnx" / f, d / f)
+    return d / "acc_linear.card.toml"
+
+
+def _onnx_model(d: Path) -> Path:
+    _card(d)
+    return d
+
+
+def _checkpointed_run(d: Path) -> Path:
+    """A run folder with a checkpoint of a tiny config (trained once per process, then copied)."""
+    src = _tiny_run()
+    dst = d / "run"
+    shutil.copytree(src, dst)
+    return dst
+
+
+_TINY_CFG = ('name = "tiny"\nepisodes = 2\nnum_envs = 2\nepisode_steps = 50\nwarmup_steps = 20\n'
+             'replay_size = 500\n')
+
+
+@functools.cache
+def _tiny_run() -> Path:
+    from cageverify.train import config as cfgmod
+    from cageverify.train.trainer import main
+
+    import atexit
+
+    root = Path(tempfile.mkdtemp(prefix="cageverify-tiny-run-"))
+    atexit.register(shutil.rmtree, root, True)
+    (root / "tiny.toml").write_text(_TINY_CFG)
+    main(cfgmod.load(root / "tiny.toml"), root / "run")
+    return root / "run"
+
+
+def _tiny_config_beside(slot: Path) -> Path:
+    cfg = slot.parent / "tiny.toml"
+    cfg.write_text(_TINY_CFG)
+    return cfg
+
+
+READERS += [
+    Reader("evaluate naturalistic CARD", ("evaluate", "naturalistic", "{}", "--episodes", "1", "-o", "{out}/c"),
+           _card, "toml"),
+    Reader("evaluate naturalistic CARD (model)", ("evaluate", "naturalistic", "{}/acc_linear.card.toml",
+                                                  "--episodes", "1", "-o", "{out}/c"),
+           _onnx_model, "binary", names="acc_linear.onnx"),
+    Reader("lipschitz POLICY (card)", ("lipschitz", "{}"),
+           _copy(REPO / "training" / "runs" / "shallow_ddpg" / "seed0" / "policy", "policy"), "json",
+           names="policy.json"),
+    Reader("lipschitz POLICY (weights)", ("lipschitz", "{}"),
+           _copy(REPO / "training" / "runs" / "shallow_ddpg" / "seed0" / "policy", "policy"), "binary",
+           names="policy.pt"),
+    Reader("train --resume (checkpoint)", ("train", "{cfg}", "-o", "{}", "--resume"), _checkpointed_run,
+           "binary", names="checkpoint.pt"),
+]
+
 #: readers whose valid run is too slow to repeat here (the spaces case): train runs an episode
-_SLOW_VALID = {"train CONFIG", "train-a2c CONFIG", "envelope SPEC --at"}
+_SLOW_VALID = {"train CONFIG", "train-a2c CONFIG", "envelope SPEC --at", "evaluate naturalistic CARD",
+               "evaluate naturalistic CARD (model)", "lipschitz POLICY (card)", "lipschitz POLICY (weights)",
+               "train --resume (checkpoint)"}
 
 
 def _argv(reader: Reader, slot: Path, out: Path) -> list[str]:
-    return [a.replace("{}", str(slot)).replace("{out}", str(out)) for a in reader.argv]
+    argv = [a.replace("{}", str(slot)).replace("{out}", str(out)) for a in reader.argv]
+    if "{cfg}" in argv:
+        argv[argv.index("{cfg}")] = str(_tiny_config_beside(slot))
+    return argv
 
 
 def _cases() -> list[tuple[Reader, str]]:
