@@ -117,10 +117,10 @@ _TINY_CFG = ('name = "tiny"\nepisodes = 2\nnum_envs = 2\nepisode_steps = 50\nwar
 
 @functools.cache
 def _tiny_run() -> Path:
+    import atexit
+
     from cageverify.train import config as cfgmod
     from cageverify.train.trainer import main
-
-    import atexit
 
     root = Path(tempfile.mkdtemp(prefix="cageverify-tiny-run-"))
     atexit.register(shutil.rmtree, root, True)
