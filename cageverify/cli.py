@@ -374,7 +374,8 @@ def plot_training_cmd(
             cfg = load_json(r / "config.json", max_bytes=2**20)
             if not isinstance(cfg, dict):
                 raise InputError(r / "config.json", None, f"expected a JSON object, got {type(cfg).__name__}")
-            read_metrics(r)
+            if not read_metrics(r):
+                raise InputError(r / "metrics.jsonl", None, "no episodes logged: nothing to plot")
         except InputError as e:
             _fail(e)
         except (OSError, ValueError) as e:

@@ -49,7 +49,12 @@ def _set(path: str, value: object) -> Callable[[dict[str, Any]], None]:
     return fn
 
 
-_DROP = object()
+class _Drop:
+    def __repr__(self) -> str:  # a stable test id (xdist workers must collect the same ids)
+        return "<dropped>"
+
+
+_DROP = _Drop()
 
 FIELD_CASES = [
     ("files", _DROP, "files"), ("files", [], "files"), ("files.scenario", _DROP, "files.scenario"),
