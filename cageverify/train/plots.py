@@ -48,8 +48,8 @@ def plot_reward(out: str | Path, reward: RewardParams | None = None) -> Path:
     return save_figure(fig, out)
 
 
-#: a metrics log of the paper's 5,000 episodes is about 2 MB
-MAX_METRICS_BYTES = 256 * 2**20
+#: a metrics log of the paper's 5,000 episodes is about 2 MB, of 100,000 (the most a config may ask) 40 MB
+MAX_METRICS_BYTES = 64 * 2**20
 
 
 def read_metrics(run: str | Path) -> list[dict[str, object]]:
