@@ -21,11 +21,9 @@ import io
 import math
 import os
 import shutil
-import signal
 import sys
 import time
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -40,6 +38,7 @@ from cageverify.errors import InputError
 from cageverify.report.cli import record, report_app
 from cageverify.train.config import TrainConfig
 from cageverify.train.trainer import CHECKPOINT, Learner, main
+from tests.badinput import deadline
 from tests.conftest import run_cli, stderr_lines
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -50,19 +49,6 @@ TINY = {"episodes": 2, "num_envs": 2, "episode_steps": 40, "warmup_steps": 10, "
 CODE = ev.CodeVersion("a" * 40, False, "2024-12-16T16:24:00+00:00")
 
 
-@contextmanager
-def deadline(seconds: int) -> Iterator[None]:
-    """A reader that blocks (a FIFO) fails the test instead of hanging it."""
-    def _raise(signum: int, frame: object) -> None:
-        raise TimeoutError(f"no answer within {seconds} s: a hang")
-
-    old = signal.signal(signal.SIGALRM, _raise)
-    signal.alarm(seconds)
-    try:
-        yield
-    finally:
-        signal.alarm(0)
-        signal.signal(signal.SIGALRM, old)
 
 
 def one_line(err: InputError, source: Path) -> str:
