@@ -17,6 +17,7 @@ import json
 import math
 import os
 import re
+import shutil
 import stat
 import tempfile
 import tomllib
@@ -339,6 +340,71 @@ def safe_component(name: object, source: str | Path | None, field: str | None) -
         raise InputError(source, field, f"{printable(name)[:80]!r} cannot name a file: use letters, digits and "
                                         "._+- (starting with a letter or digit, at most 128 characters)")
     return name
+
+
+# ---------------------------------------------------------------- output sets
+
+#: the marker of a pending set whose every file was written: it lists the names to move
+SET_COMPLETE = "COMPLETE"
+
+
+@contextlib.contextmanager
+def output_set(directory: str | Path, pending_name: str) -> Iterator[Path]:
+    """Write several files (or folders) of ``directory`` as a whole or not at all.
+
+    The block writes the new entries into ``directory/pending_name/`` (yielded); when it
+    ends without an exception their names are written to a ``COMPLETE`` marker and each is
+    moved over its old namesake (a folder replaces the whole old folder). A kill before the
+    marker leaves the old set untouched, one after it leaves a move that
+    :func:`recover_set` (called first by every write) finishes; an exception in the block
+    drops the pending entries. Entries of ``directory`` not in the set are left alone."""
+    directory = Path(directory)
+    recover_set(directory, pending_name)
+    pending = directory / pending_name
+    pending.mkdir(parents=True)
+    try:
+        yield pending
+    except BaseException:
+        shutil.rmtree(pending, ignore_errors=True)
+        raise
+    names = sorted(p.name for p in pending.iterdir() if not p.name.startswith("."))
+    atomic_write_text(pending / SET_COMPLETE, json.dumps(names) + "\n")
+    recover_set(directory, pending_name)
+
+
+def recover_set(directory: str | Path, pending_name: str) -> None:
+    """Bring ``directory`` to a whole set after an interrupted :func:`output_set`: a pending
+    set marked complete is moved into place (every step can be redone), one not complete
+    (or whose marker is not this module's) is dropped; the old set was never touched."""
+    directory = Path(directory)
+    pending = directory / pending_name
+    if pending.is_symlink() or (pending.exists() and not pending.is_dir()):
+        pending.unlink()
+        return
+    if not pending.is_dir():
+        return
+    names: Any = None
+    marker = pending / SET_COMPLETE
+    if marker.is_file() and not marker.is_symlink():
+        try:
+            names = json.loads(marker.read_text(encoding="utf-8"))
+        except (ValueError, OSError):
+            names = None
+    if not (isinstance(names, list) and all(isinstance(n, str) and _NAME.fullmatch(n) and n != SET_COMPLETE
+                                            for n in names)):
+        shutil.rmtree(pending)
+        return
+    for name in names:
+        new, target = pending / name, directory / name
+        if not (new.exists() or new.is_symlink()):
+            continue  # moved before the interruption
+        if target.is_dir() and not target.is_symlink():
+            old = pending / f".old-{name}"
+            if old.exists():
+                shutil.rmtree(old)
+            os.replace(target, old)
+        os.replace(new, target)
+    shutil.rmtree(pending)
 
 
 # ---------------------------------------------------------------- output folders in use

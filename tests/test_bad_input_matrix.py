@@ -164,9 +164,11 @@ def _argv(reader: Reader, slot: Path, out: Path) -> list[str]:
     return argv
 
 
-def _cases() -> list[tuple[Reader, str]]:
-    ids = ["empty", "garbage", "truncated", "deep-nesting", "200MB", "folder", "dangling-symlink", "fifo"]
-    return [(r, c) for r in READERS for c in ids]
+CORRUPTIONS = ["empty", "garbage", "truncated", "deep-nesting", "200MB", "folder", "dangling-symlink", "fifo"]
+
+
+def _cases(readers: list[Reader] = READERS) -> list[tuple[Reader, str]]:
+    return [(r, c) for r in readers for c in CORRUPTIONS]
 
 
 @pytest.mark.parametrize(("reader", "case"), _cases(), ids=[f"{r.name} / {c}" for r, c in _cases()])
@@ -223,4 +225,41 @@ def test_hostile_spec_content_is_named_in_one_line(cid: str, edit, says: str, co
     assert len(got.lines) == 1 and "bad spec.toml" in got.lines[0], got.lines
     assert says.lower() in got.lines[0].lower(), got.lines
     assert "\x1b" not in got.stderr and "\u202e" not in got.stderr  # never printed raw to a terminal
+    assert got.seconds < DEADLINE_S
+
+
+# ---------------------------------------------------------------- evidence records
+
+EVIDENCE = REPO / "reports" / "evidence"
+
+
+def _evidence_folder(d: Path) -> Path:
+    dst = d / "evidence"
+    dst.mkdir(parents=True)
+    shutil.copy(EVIDENCE / "EV-rss.json", dst / "EV-rss.json")
+    return dst
+
+
+#: the checkers of evidence: a broken record is what they exist to find, so it is a finding
+#: (exit 1) that names the record, not bad input; but never a traceback, a hang or a pass
+EVIDENCE_READERS = [
+    Reader("recheck --evidence", ("recheck", "--evidence", "{}", "--id", "EV-rss"), _evidence_folder, "json",
+           names="EV-rss.json"),
+    Reader("report check --evidence", ("report", "check", "--case", str(REPO / "reports" / "safety_case.toml"),
+                                       "--evidence", "{}", "--id", "EV-rss"), _evidence_folder, "json",
+           names="EV-rss.json"),
+]
+
+
+@pytest.mark.parametrize(("reader", "case"), _cases(EVIDENCE_READERS),
+                         ids=[f"{r.name} / {c}" for r, c in _cases(EVIDENCE_READERS)])
+def test_a_broken_evidence_record_is_a_finding_naming_it(reader: Reader, case: str, tmp_path: Path,
+                                                         capsys: pytest.CaptureFixture[str]) -> None:
+    slot = dict(corruptions(reader, tmp_path / "in")).get(case)
+    assert slot is not None
+    got = run_main(_argv(reader, slot, tmp_path), capsys, tmp_path)
+    out = got.stdout + got.stderr
+    assert "Traceback" not in out, out
+    assert got.code == 1, (got.code, out[-2000:])
+    assert "EV-rss.json" in out and "corrupt" in out, out
     assert got.seconds < DEADLINE_S

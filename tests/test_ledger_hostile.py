@@ -77,10 +77,10 @@ def test_a_write_killed_while_it_swaps_is_completed_by_the_next_one(
             calls["n"] += 1
             raise KeyboardInterrupt
 
-    monkeypatch.setattr(prover.os, "replace", dies_after_the_smtlib_swap)
+    monkeypatch.setattr(os, "replace", dies_after_the_smtlib_swap)
     with pytest.raises(KeyboardInterrupt):
         write_ledger(*reports["toy"], tmp_path)
-    monkeypatch.setattr(prover.os, "replace", real)
+    monkeypatch.setattr(os, "replace", real)
     assert calls["n"] == 1
     with pytest.raises(InputError, match="interrupted"):  # never a silent mixture
         check_ledger(tmp_path, solvers=("z3",))

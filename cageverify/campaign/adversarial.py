@@ -794,7 +794,7 @@ def evaluate(refs: Sequence[Any], out_dir: Path, *, speed_ranges: Sequence[str] 
              backend: str = "local", jobs: int = 1, address: str | None = None, fresh: bool = False,
              progress: Callable[[int, int, str], None] | None = None) -> list[dict[str, Any]]:
     """``adversaries`` adversaries per policy and speed range (one shard each, seeds 0..n-1);
-    writes adversarial.{md,json} and the figures ``adversarial_<group>_<range>.png``."""
+    writes adversarial.{md,json} and the figures ``adversarial_<group>_<range>.png``, as one set."""
     from cageverify.campaign import policies, shards
 
     cfg = AdversaryConfig.from_json(dict(config or {}))  # validate before planning
@@ -812,22 +812,25 @@ def evaluate(refs: Sequence[Any], out_dir: Path, *, speed_ranges: Sequence[str] 
                     "policy": ref.text, "label": ref.label, "policy_sha256": sha, "speed_range": rng, "seed": s,
                     "episodes": episodes, "config": cfg.to_json()}))
     results = shards.run(plan, out_dir, backend=backend, jobs=jobs, address=address, fresh=fresh,
-                         meta={"campaign": "adversarial"}, progress=progress)
+                         meta={"campaign": "adversarial"}, progress=progress,
+                         summary=("adversarial.md", "adversarial.json", "adversarial_*.png"))
     for shard, res in zip(plan, results, strict=True):  # saved cases, relative to the campaign folder
         for c in res["cases"]:
             c["path"] = f"{shard.key}/{c['path']}"
     rows = summarise(results)
     figures = []
-    for rng in speed_ranges:
-        for group, labels in _groups([r.label for r in refs]).items():
-            runs = {lab: [r for r in results if r["label"] == lab and r["speed_range"] == rng] for lab in labels}
-            lo, hi = SPEED_RANGES[rng]
-            path = out_dir / f"adversarial_{group}_{rng}.png"
-            plot_adversarial(runs, path, f"{group} models, lead speed in [{lo:g}, {hi:g}] m/s, "
-                             f"{adversaries} adversaries each", smooth=max(1, episodes // 50))
-            figures.append(path.name)
-    doc = {"campaign": "adversarial", "config": cfg.to_json(), "episodes": episodes, "adversaries": adversaries,
-           "rows": rows, "figures": figures}
-    atomic_write_text(out_dir / "adversarial.md", render_markdown(rows))
-    atomic_write_text(out_dir / "adversarial.json", json.dumps(doc, indent=2) + "\n")
+    with shards.summary_set(out_dir) as pending:
+        for rng in speed_ranges:
+            for group, labels in _groups([r.label for r in refs]).items():
+                runs = {lab: [r for r in results if r["label"] == lab and r["speed_range"] == rng]
+                        for lab in labels}
+                lo, hi = SPEED_RANGES[rng]
+                path = pending / f"adversarial_{group}_{rng}.png"
+                plot_adversarial(runs, path, f"{group} models, lead speed in [{lo:g}, {hi:g}] m/s, "
+                                 f"{adversaries} adversaries each", smooth=max(1, episodes // 50))
+                figures.append(path.name)
+        doc = {"campaign": "adversarial", "config": cfg.to_json(), "episodes": episodes,
+               "adversaries": adversaries, "rows": rows, "figures": figures}
+        atomic_write_text(pending / "adversarial.md", render_markdown(rows))
+        atomic_write_text(pending / "adversarial.json", json.dumps(doc, indent=2) + "\n")
     return rows

@@ -336,11 +336,16 @@ def render_csv(rows: Sequence[dict[str, Any]]) -> str:
     return buf.getvalue()
 
 
+#: the summary set a naturalistic campaign writes
+SUMMARY = ("table.md", "headway.png", "table.csv", "table.json")
+
+
 def evaluate(refs: Sequence[policies.PolicyRef], spec: CageSpec, out_dir: Path, *, cage_enabled: bool = False,
              episodes: int = 120, shard_size: int = 30, traces: bool = True, backend: str = "local",
              jobs: int = 1, address: str | None = None, fresh: bool = False,
              progress: Callable[[int, int, str], None] | None = None) -> list[dict[str, Any]]:
-    """Plan, run (or resume) and summarise a naturalistic campaign; write table.{md,csv,json}."""
+    """Plan, run (or resume) and summarise a naturalistic campaign; write table.{md,csv,json}
+    and headway.png, as one set."""
     from cageverify.io import atomic_write_text
 
     verify_set()
@@ -348,7 +353,7 @@ def evaluate(refs: Sequence[policies.PolicyRef], spec: CageSpec, out_dir: Path, 
                       traces=traces)
     meta = {"campaign": "naturalistic", "set_sha256": set_sha256(), "spec_sha256": spec.sha256}
     results = shards.run(plan, out_dir, backend=backend, jobs=jobs, address=address, meta=meta, fresh=fresh,
-                         progress=progress)
+                         summary=SUMMARY, progress=progress)
     rows = summarise(results, cage_enabled)
     doc = {"campaign": "naturalistic", "cageverify": __version__, "set": SET_FILE, "set_sha256": set_sha256(),
            "spec": {"name": spec.name, "sha256": spec.sha256}, "cage_enabled": cage_enabled, "policies": rows,
@@ -356,11 +361,12 @@ def evaluate(refs: Sequence[policies.PolicyRef], spec: CageSpec, out_dir: Path, 
     md = render_markdown(rows)
     if any("/" in r["label"] for r in rows):
         md += "\nSeeds of each model pooled:\n\n" + render_markdown(by_model(rows)).split("\n\n", 1)[1]
-    atomic_write_text(out_dir / "table.md", md)
-    plot_headways(by_model(rows) if any("/" in r["label"] for r in rows) else rows, out_dir / "headway.png",
-                  cage_enabled)
-    atomic_write_text(out_dir / "table.csv", render_csv(rows))
-    atomic_write_text(out_dir / "table.json", json.dumps(doc, indent=2) + "\n")
+    with shards.summary_set(out_dir) as pending:
+        atomic_write_text(pending / "table.md", md)
+        plot_headways(by_model(rows) if any("/" in r["label"] for r in rows) else rows, pending / "headway.png",
+                      cage_enabled)
+        atomic_write_text(pending / "table.csv", render_csv(rows))
+        atomic_write_text(pending / "table.json", json.dumps(doc, indent=2) + "\n")
     return rows
 
 

@@ -544,7 +544,7 @@ def run_shard(params: dict[str, Any], work: Path) -> dict[str, Any]:
 def evaluate(refs: Sequence[Any], spec: CageSpec, out_dir: Path, *, backend: str = "local", jobs: int = 1,
              address: str | None = None, fresh: bool = False,
              progress: Any = None) -> dict[str, Any]:
-    """Every bundled case for every policy (one shard each); writes ncap.md and ncap.json."""
+    """Every bundled case for every policy (one shard each); writes ncap.md and ncap.json, as one set."""
     from cageverify.campaign import policies, shards
     from cageverify.io import atomic_write_text
 
@@ -556,11 +556,13 @@ def evaluate(refs: Sequence[Any], spec: CageSpec, out_dir: Path, *, backend: str
                                  task=TASK, params={"policy": ref.text, "label": ref.label, "policy_sha256": sha,
                                                     "spec_toml": spec_text, "spec_source": Path(spec.source).name}))
     results = shards.run(plan, out_dir, backend=backend, jobs=jobs, address=address, fresh=fresh,
-                         meta={"campaign": "ncap", "spec_sha256": spec.sha256}, progress=progress)
+                         meta={"campaign": "ncap", "spec_sha256": spec.sha256}, summary=("ncap.md", "ncap.json"),
+                         progress=progress)
     head = render_markdown({}).rstrip("\n")
     md = head + "\n\n" + "\n\n".join(r["markdown"].rstrip("\n") for r in results) + "\n"
     doc = {"protocol": dict(PROTOCOL), "friction": FRICTION, "spec": {"name": spec.name, "sha256": spec.sha256},
            "policies": {r["label"]: r["results"] for r in results}}
-    atomic_write_text(out_dir / "ncap.md", md)
-    atomic_write_text(out_dir / "ncap.json", json.dumps(doc, indent=2) + "\n")
+    with shards.summary_set(out_dir) as pending:
+        atomic_write_text(pending / "ncap.md", md)
+        atomic_write_text(pending / "ncap.json", json.dumps(doc, indent=2) + "\n")
     return doc

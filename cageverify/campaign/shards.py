@@ -24,6 +24,8 @@ then is its result file written (atomically). A reader therefore sees a shard ei
 (its result and every file it names) or not at all, and a run killed at any point leaves no
 result that names files it did not write; the next run simply runs that shard again. A
 folder is locked for the whole run (:func:`locked`): a second run into it is refused at once.
+The summary a campaign writes from the results (tables, figures) is one set too
+(:func:`summary_set`), and ``--fresh`` removes it before the results it describes.
 
 Backends:
 
@@ -41,6 +43,7 @@ backend ran them (tested).
 from __future__ import annotations
 
 import concurrent.futures as cf
+import contextlib
 import hashlib
 import importlib
 import json
@@ -62,6 +65,7 @@ from cageverify.io import (
     die_with_parent,
     folder_lock,
     loads_json,
+    output_set,
     package_digest,
     read_text,
 )
@@ -230,11 +234,15 @@ def _store(out: Path, shard: Shard, gathered: Gathered) -> dict[str, Any]:
 
 def run(shards: Sequence[Shard], out_dir: str | Path, *, backend: str = "local", jobs: int = 1,
         address: str | None = None, meta: dict[str, Any] | None = None, fresh: bool = False,
-        progress: Callable[[int, int, str], None] | None = None) -> list[dict[str, Any]]:
+        summary: Sequence[str] = (), progress: Callable[[int, int, str], None] | None = None
+        ) -> list[dict[str, Any]]:
     """Run every unfinished shard; return all results in shard order.
 
     ``progress(done, total, key)`` is called as shards finish (finished ones
     from an earlier run count at once). The folder is locked for the run (:func:`locked`).
+    ``summary`` names (glob patterns) the files of OUT that summarise the results, written
+    as one set by :func:`summary_set`: ``fresh`` removes them first, so that no summary
+    describes results that are gone.
     """
     if backend not in BACKENDS:
         raise CampaignError(None, "backend", f"unknown backend {backend!r} (allowed: {', '.join(BACKENDS)})")
@@ -243,16 +251,28 @@ def run(shards: Sequence[Shard], out_dir: str | Path, *, backend: str = "local",
     out = Path(out_dir)
     with locked(out, "out_dir"):
         return _run(shards, out, backend=backend, jobs=jobs, address=address, meta=meta or {}, fresh=fresh,
-                    progress=progress)
+                    summary=summary, progress=progress)
+
+
+#: where a campaign's summary set is assembled (:func:`summary_set`)
+SUMMARY_PENDING = ".summary-pending"
+
+
+def summary_set(out_dir: str | Path) -> contextlib.AbstractContextManager[Path]:
+    """Write a campaign's summary files (tables, figures) as a whole or not at all: the
+    block writes them into the yielded folder, and they replace the old ones together when
+    it ends (:func:`cageverify.io.output_set`)."""
+    return output_set(out_dir, SUMMARY_PENDING)
 
 
 def _run(shards: Sequence[Shard], out: Path, *, backend: str, jobs: int, address: str | None,
-         meta: dict[str, Any], fresh: bool, progress: Callable[[int, int, str], None] | None
-         ) -> list[dict[str, Any]]:
+         meta: dict[str, Any], fresh: bool, summary: Sequence[str],
+         progress: Callable[[int, int, str], None] | None) -> list[dict[str, Any]]:
     if fresh:
-        # results first, so that no result ever names a folder already removed
-        for p in [out / "shards", out / "campaign.json", *(out / s.key for s in shards),
-                  *(_staging(out, s) for s in shards)]:
+        # summaries first, then results, so that nothing ever names what was already removed
+        derived = [p for pattern in summary for p in sorted(out.glob(pattern))]
+        for p in [out / SUMMARY_PENDING, *derived, out / "shards", out / "campaign.json",
+                  *(out / s.key for s in shards), *(_staging(out, s) for s in shards)]:
             if p.is_dir() and not p.is_symlink():
                 shutil.rmtree(p)
             else:

@@ -11,7 +11,6 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
-import os
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -21,7 +20,14 @@ import z3
 
 from cageverify import __version__
 from cageverify.errors import InputError
-from cageverify.io import atomic_write_text, load_json, printable, read_text
+from cageverify.io import (
+    atomic_write_text,
+    load_json,
+    output_set,
+    printable,
+    read_text,
+    recover_set,
+)
 from cageverify.prover.engine import (
     DEFAULT_CVC5_RLIMIT,
     DEFAULT_GUARD_S,
@@ -139,24 +145,21 @@ def write_ledger(report: ProofReport, spec: CageSpec, directory: Path) -> Path:
     and drops a pending ledger that was never completed).
     """
     directory = Path(directory)
-    recover_ledger(directory)
-    pending = directory / PENDING
     header = smtlib_header(spec)
     entries = []
     by_id = {q.id: q for q in catalogue(spec)}
-    for r in report.results:
-        text = to_smtlib(by_id[r.id], header)
-        atomic_write_text(pending / "smtlib" / f"{r.id}.smt2", text)
-        entry = r.to_json(with_seconds=False)
-        entry["smtlib"] = f"smtlib/{r.id}.smt2"
-        entry["smtlib_sha256"] = hashlib.sha256(text.encode()).hexdigest()
-        entries.append(entry)
-    doc = report.to_json(with_seconds=False)
-    doc["results"] = entries
-    doc["tool"] = {"cageverify": __version__, "z3": z3.get_version_string()}
-    atomic_write_text(pending / "ledger.json", json.dumps(doc, indent=2, sort_keys=False) + "\n")
-    atomic_write_text(pending / "COMPLETE", "")
-    recover_ledger(directory)
+    with output_set(directory, PENDING) as pending:
+        for r in report.results:
+            text = to_smtlib(by_id[r.id], header)
+            atomic_write_text(pending / "smtlib" / f"{r.id}.smt2", text)
+            entry = r.to_json(with_seconds=False)
+            entry["smtlib"] = f"smtlib/{r.id}.smt2"
+            entry["smtlib_sha256"] = hashlib.sha256(text.encode()).hexdigest()
+            entries.append(entry)
+        doc = report.to_json(with_seconds=False)
+        doc["results"] = entries
+        doc["tool"] = {"cageverify": __version__, "z3": z3.get_version_string()}
+        atomic_write_text(pending / "ledger.json", json.dumps(doc, indent=2, sort_keys=False) + "\n")
     return directory / "ledger.json"
 
 
@@ -168,25 +171,7 @@ def recover_ledger(directory: Path) -> None:
     """Bring a ledger folder to a whole state after an interrupted :func:`write_ledger`:
     a pending ledger marked complete is moved into place (each step can be redone), one
     not complete is dropped (the old ledger was never touched)."""
-    import shutil
-
-    directory = Path(directory)
-    pending = directory / PENDING
-    if not pending.is_dir():
-        return
-    if not (pending / "COMPLETE").is_file():
-        shutil.rmtree(pending)
-        return
-    if (pending / "smtlib").is_dir():
-        if (directory / "smtlib").exists():
-            old = pending / "old-smtlib"
-            if old.exists():
-                shutil.rmtree(old)
-            os.replace(directory / "smtlib", old)
-        os.replace(pending / "smtlib", directory / "smtlib")
-    if (pending / "ledger.json").is_file():
-        os.replace(pending / "ledger.json", directory / "ledger.json")
-    shutil.rmtree(pending)
+    recover_set(directory, PENDING)
 
 
 def strip_cross_check(report: ProofReport) -> ProofReport:

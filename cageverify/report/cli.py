@@ -99,7 +99,7 @@ def _evidence_dir(evidence: Path) -> Path:
     try:
         if not evidence.is_dir():
             raise InputError(evidence, "--evidence", "not a folder" if os.path.lexists(evidence) else "no such folder")
-        if not any(p.is_file() for p in evidence.glob("*.json")):
+        if next(iter(evidence.glob("*.json")), None) is None:  # a record that is not a file is a corrupt one
             raise InputError(evidence, "--evidence", "holds no evidence records (*.json)")
     except OSError as e:
         raise InputError(evidence, "--evidence", f"cannot read: {e.strerror or e}") from None
