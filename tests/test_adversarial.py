@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -124,6 +125,12 @@ def test_tampered_case_does_not_replay(tmp_path: Path) -> None:
     t_part, _value = lines[k].split("value = ")
     lines[k] = f"{t_part}value = -5.5 }},\n"
     path.write_text("".join(lines))
+    with pytest.raises(InputError, match="does not match its SHA-256"):  # the file is not the one recorded
+        adv.replay_case(folder, check_policy=False)
+    case_json = folder / "case.json"  # a tamperer who also rewrites the recorded hash: the replay disagrees
+    case = json.loads(case_json.read_text())
+    case["sha256"]["scenario.toml"] = hashlib.sha256(path.read_bytes()).hexdigest()
+    case_json.write_text(json.dumps(case))
     with pytest.raises(InternalError, match="does not replay"):
         adv.replay_case(folder, check_policy=False)
 
