@@ -19,6 +19,7 @@ prove: $(STAMP)
 
 lint: $(STAMP)
 	$(BIN)/ruff check cageverify tests property_tests bench
+	$(BIN)/lint-imports  # the layers of docs/architecture.md (pyproject.toml)
 
 typecheck: $(STAMP)
 	$(BIN)/mypy cageverify

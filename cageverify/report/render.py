@@ -53,7 +53,7 @@ from cageverify.report.gsn import (
 from cageverify.report.text import latin, para
 
 if TYPE_CHECKING:
-    from cageverify.report.builder import Provenance
+    from cageverify.report.provenance import Provenance
 
 MARGIN = 46.0  # [pt]
 MANIFEST_NAME = "evidence-manifest.json"
