@@ -17,6 +17,7 @@ import pytest
 
 from cageverify import evidence as ev
 from cageverify.errors import InputError
+from cageverify.evidence import fingerprint, gitstate
 
 
 def _sha(data: bytes) -> str:
@@ -450,13 +451,22 @@ def test_code_version_reads_pack_files(tmp_path: Path) -> None:
     assert ev.code_version(work).dirty is True
 
 
+def test_code_version_reads_an_index_of_version_4(tmp_path: Path) -> None:
+    work, commit = _packed_repo(tmp_path)  # paths sub/f0.txt, sub/f1.txt, ...: v4 stores their shared prefix once
+    _git(work, "update-index", "--index-version", "4")
+    assert (work / ".git" / "index").read_bytes()[4:8] == struct.pack(">I", 4)
+    assert ev.code_version(work) == ev.CodeVersion(commit, False, "2024-12-16T17:24:00+01:00")
+    (work / "sub" / "f2.txt").write_text("edited\n", encoding="utf-8")
+    assert ev.code_version(work).dirty is True
+
+
 def test_every_packed_object_reads_as_git_reads_it(tmp_path: Path) -> None:
     work, _ = _packed_repo(tmp_path)
     (pack,) = (work / ".git" / "objects" / "pack").glob("*.idx")
     rows = [line.split() for line in _git(work, "verify-pack", "-v", str(pack)).splitlines()]
     objects = [(r[0], r[1], len(r) > 5) for r in rows if len(r) >= 5 and len(r[0]) == 40]
     assert any(delta for _, _, delta in objects), "the pack holds no delta: the test would prove little"
-    store = ev._Objects(work / ".git", 20)
+    store = gitstate._Objects(work / ".git", 20)
     for sha, kind, _ in objects:
         body = subprocess.run(["git", "-C", str(work), "cat-file", kind, sha], check=True,
                               capture_output=True).stdout
@@ -610,7 +620,7 @@ def test_a_file_that_cannot_be_read_is_named_not_a_crash(tree: Path, monkeypatch
             raise PermissionError(13, "Permission denied")
         return real(path)
 
-    monkeypatch.setattr(ev, "sha256_path", denied)
+    monkeypatch.setattr(fingerprint, "sha256_path", denied)  # what Hasher calls
     with pytest.raises(ev.EvidenceError) as e:
         ev.status(rec, tree)
     assert str(e.value) == f"{tree / 'spec.toml'}: cannot read: Permission denied"

@@ -391,7 +391,7 @@ def parse(doc: Mapping[str, Any], path: Path, sha256: str = "") -> Case:
     for i, row in enumerate(rows("evidence")):
         t = _Table(path, where(row, "evidence", i), row, ("id", "kind", "text"), ("produce",))
         cid = t.str_("id")
-        if not ev._ID_RE.match(cid):
+        if not ev.ID_RE.match(cid):
             raise CaseError(path, f"evidence[{i}].id", f"{cid!r} is not an evidence id (EV-...)")
         if cid in catalogue:
             raise CaseError(path, cid, "duplicate evidence id in the catalogue")
