@@ -726,3 +726,16 @@ def test_non_finite_model_output_reaches_the_cage_as_nan() -> None:
     obs[1, 2] = np.nan
     a = policy(obs)
     assert np.isnan(a[1]) and np.isfinite(a[[0, 2]]).all()
+
+
+def test_the_documented_ops_are_the_supported_ones() -> None:
+    """docs/onnx.md lists the importer's ops: the list and SUPPORTED_OPS must not drift apart."""
+    import re
+
+    from cageverify.onnx_policy import SUPPORTED_OPS
+
+    text = (REPO / "docs" / "onnx.md").read_text(encoding="utf-8")
+    section = text.split("## Importer", 1)[1].split("Recurrent and control-flow ops", 1)[0]
+    bullets = "\n".join(line for line in section.splitlines() if line.startswith(("* ", "  ")))
+    documented = {m for m in re.findall(r"`([A-Z][A-Za-z]+)`", bullets)}
+    assert documented == set(SUPPORTED_OPS), (documented ^ set(SUPPORTED_OPS))
