@@ -21,8 +21,8 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from cageverify import spec as specmod
-from cageverify.analysis import bmc
-from cageverify.analysis.bmc import BmcConfig, InitialBox, LeadBounds
+from cageverify.analysis import bmc, step_graph
+from cageverify.analysis.bmc import BmcConfig, InitialBox, LeadBounds, falsifiers
 from cageverify.sim.dynamics import VehicleParams
 
 from .budget import examples
@@ -93,10 +93,10 @@ def test_the_pool_has_every_kind_of_answer(reference: list[tuple[Any, ...]]) -> 
 def test_any_order_in_one_process_gives_the_fresh_answers(reference: list[tuple[Any, ...]],
                                                           order: list[int]) -> None:
     pool = _pool()
-    saved = bmc._GRAPHS_MAX
-    bmc._GRAPHS_MAX = 3  # evict, free and re-trace graphs all the time
+    saved = step_graph.GRAPH_CACHE_MAX, falsifiers.SIMULATOR_CACHE_MAX
+    step_graph.GRAPH_CACHE_MAX = falsifiers.SIMULATOR_CACHE_MAX = 3  # evict, free and re-trace graphs all the time
     try:
         for i in order:
             assert _answer(pool[i]) == reference[i], f"query {i} after {order}"
     finally:
-        bmc._GRAPHS_MAX = saved
+        step_graph.GRAPH_CACHE_MAX, falsifiers.SIMULATOR_CACHE_MAX = saved

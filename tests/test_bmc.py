@@ -30,6 +30,8 @@ from cageverify.analysis.bmc import (
     LeadBounds,
     TransitionSystem,
 )
+from cageverify.analysis.bmc.encoding import symbol_at
+from cageverify.analysis.z3work import z3_rational
 from cageverify.errors import InputError
 from cageverify.ops import ExactOps
 from cageverify.prover.engine import Verdict
@@ -37,6 +39,7 @@ from cageverify.sim import scenario as scenmod
 from cageverify.sim.dynamics import VehicleParams
 from cageverify.sim.lead import LeadParams
 from cageverify.sim.loop import RewardParams, closed_loop
+from cageverify.sim.policies import ReplayPolicy
 from cageverify.sim.rollout import rollout
 from tests.conftest import REPO, SPECS_DIR
 
@@ -123,10 +126,10 @@ def test_relaxed_step_admits_the_exact_successor(bundled: specmod.CageSpec) -> N
             s = z3.SolverFor("QF_LRA")
             s.add(*ts.trans(0))
             for name, x in zip(bmc.STATE, st, strict=True):
-                s.add(bmc._var(name, 0) == bmc._q(x))
+                s.add(symbol_at(name, 0) == z3_rational(x))
             for name, x in zip(bmc.STATE, nxt, strict=True):
-                s.add(bmc._var(name, 1) == bmc._q(x))
-            s.add(bmc._var("action", 0) == bmc._q(action), bmc._var("a_lead", 0) == bmc._q(a_lead))
+                s.add(symbol_at(name, 1) == z3_rational(x))
+            s.add(symbol_at("action", 0) == z3_rational(action), symbol_at("a_lead", 0) == z3_rational(a_lead))
             assert s.check() == z3.sat, (st, action, a_lead, nxt)
             for name, x in zip(bmc.STATE, nxt, strict=True):
                 enc = ts.enclosures[1][name]
@@ -236,7 +239,7 @@ def test_counterexamples_replay_and_tampered_ones_are_errors(never_brake: specmo
     assert np.array_equal(scn.lead_accel(0.04), np.asarray(cex.lead_accels_mps2))
     assert np.array_equal(actions, np.asarray(cex.actions))
     assert Counterexample.from_json(__import__("json").loads(paths["json"].read_text())) == cex
-    rows = rollout(bmc.ReplayPolicy(actions), scenarios=[scn], spec=never_brake, cage_enabled=True)
+    rows = rollout(ReplayPolicy(actions), scenarios=[scn], spec=never_brake, cage_enabled=True)
     assert rows[0].collided and rows[0].steps == cex.steps
     braking = Counterexample(**{**cex.__dict__, "actions": tuple(-1.0 for _ in cex.actions)})
     rep = bmc.replay(never_brake, braking)
@@ -258,7 +261,7 @@ def test_bundled_cage_realistic_cell_collides(bundled: specmod.CageSpec) -> None
     assert cex is not None and r.replay is not None and r.replay.collided and r.replay.certified is True
     assert (cex.gap_m, cex.v_host_mps, cex.v_lead_mps) == (50.0, 25.0, 25.0)
     scn = scenmod.load(REPO / "cageverify" / "scenarios" / "lead_emergency_stop.toml")
-    rows = rollout(bmc.ReplayPolicy(np.ones(scn.steps(0.04))), scenarios=[scn], spec=bundled, cage_enabled=True)
+    rows = rollout(ReplayPolicy(np.ones(scn.steps(0.04))), scenarios=[scn], spec=bundled, cage_enabled=True)
     assert rows[0].collided
 
 

@@ -27,6 +27,7 @@ from cageverify.analysis.envelope import (
 from cageverify.errors import InputError
 from cageverify.prover.engine import Verdict
 from cageverify.sim.dynamics import VehicleParams
+from cageverify.sim.policies import ReplayPolicy
 from cageverify.sim.rollout import rollout
 from tests.conftest import SPECS_DIR
 
@@ -104,7 +105,7 @@ def test_refuted_cells_carry_counterexamples_that_replay(never_brake: specmod.Ca
         assert box.contains(Fraction(cex.gap_m), Fraction(cex.v_host_mps), Fraction(cex.v_lead_mps),
                             Fraction(cex.a_host_mps2))  # a state of the cell's box
         scn, actions = bmc.load_counterexample(cell.files)
-        rows = rollout(bmc.ReplayPolicy(actions), scenarios=[scn], spec=never_brake, cage_enabled=True)
+        rows = rollout(ReplayPolicy(actions), scenarios=[scn], spec=never_brake, cage_enabled=True)
         assert rows[0].collided and rows[0].steps == cell.collision_step
     doc = (tmp_path / "out" / "envelope.json").read_text()
     again = EnvelopeResult.from_json(__import__("json").loads(doc))

@@ -500,7 +500,7 @@ def test_envelope_verdict_from_the_cell_counts(root: Path, counts: dict[str, int
     assert rec.figures["horizon_steps"] == 50 and rec.figures["cells"] == sum(counts.values())
     assert rec.figures["errors"] == counts.get("error", counts.get("errors"))
     assert [(a.path, a.caption) for a in rec.artefacts] == [("env.json", ""), ("env.png", "the envelope")]
-    assert {"code.analysis.envelope", "code.analysis.bmc", "spec"} <= set(rec.about)
+    assert {"code.analysis.envelope", "code.analysis.bmc", "code.analysis.step_graph", "spec"} <= set(rec.about)
 
 
 def test_envelope_cites_the_counterexamples_and_the_standstill_query_beside_its_result(root: Path) -> None:

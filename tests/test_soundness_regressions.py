@@ -22,6 +22,7 @@ import pytest
 from cageverify import spec as specmod
 from cageverify.analysis import bmc, certify, envelope, paving
 from cageverify.analysis.bmc import BmcConfig, InitialBox, LeadBounds
+from cageverify.analysis.bmc.counterexample import certify_by_intervals
 from cageverify.ops import ExactOps
 from cageverify.prover.engine import Verdict
 from cageverify.sim.dynamics import VehicleParams
@@ -110,7 +111,7 @@ def test_the_standstill_creep_is_certified_in_the_exact_model(bundled: specmod.C
     refutation before. The exact forms decide it: the exact model collides too."""
     cex = _standstill_cex(mu)
     g = bmc.trace_step(bundled, Fraction(cex.friction), VehicleParams())
-    assert bmc._certify_intervals(g, cex) is None  # why the exact forms are needed
+    assert certify_by_intervals(g, cex) is None  # why the exact forms are needed
     assert bmc.certify_collision(bundled, cex) is True
     rep = bmc.replay(bundled, cex)
     assert rep.verdict is Verdict.REFUTED and rep.certified is True

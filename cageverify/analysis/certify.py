@@ -1,7 +1,8 @@
 """Certificates in the exact real-arithmetic model: does a counterexample collide there?
 
 A refutation is found and replayed in the float64 simulator; a proof is about the
-exact real-arithmetic model (:mod:`cageverify.analysis.bmc`). :func:`certify_collision`
+exact real-arithmetic model (:mod:`cageverify.analysis.bmc`).
+:func:`~cageverify.analysis.bmc.counterexample.certify_collision`
 closes the gap: it re-simulates the counterexample's inputs, taken as the exact
 rationals of its floats, through the *same traced step graph* the proofs use, in
 **exact rational affine arithmetic**:
@@ -182,7 +183,7 @@ class _Undecided(Exception):
 
 
 def exact_step(graph: Any, state: Sequence[Form], inputs: Sequence[Form], sym: _Symbols) -> list[Form]:
-    """The post-step (gap, v, a, v_lead) of ``graph`` (a :class:`~cageverify.analysis.bmc.StepGraph`)
+    """The post-step (gap, v, a, v_lead) of ``graph`` (a :class:`~cageverify.analysis.step_graph.StepGraph`)
     as exact forms, for the state and input forms given (in ``graph.inputs`` order)."""
     val: dict[int, Any] = dict(zip(graph.inputs, [*state, *inputs], strict=True))
     for i in graph.order:

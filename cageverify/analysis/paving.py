@@ -1,55 +1,12 @@
 """Reachability of the caged closed loop by box paving: vectorised interval arithmetic.
 
-The z3 unrolling of :mod:`cageverify.analysis.bmc` carries the exact rational
-trajectory through every step and stops scaling after 25-80 steps. This module
-proves a horizon of hundreds of steps another way: it over-approximates the set
-of states reachable at step k by a finite union of boxes over
-(gap, v, a, v_lead), for *every* policy action in [-1, 1] and every lead
-acceleration in [a_min, a_max] at every step, and checks that no box reaches
-gap <= 0.
-
-One step maps every box through the traced closed-loop step
-(:class:`~cageverify.analysis.bmc.StepGraph`, the simulator's own step) in
-interval arithmetic, all boxes at once in numpy:
-
-* every real node is either an *atom* (an input, a product, a quotient, a min,
-  max or where) or a *linear combination of atoms*; a linear node is enclosed
-  from its combination, so a value the step uses twice (the actuator lag's
-  ``a + (dt/tau)(a_cmd - a)``) cancels exactly, as affine arithmetic would
-  within the step; a comparison of two linear nodes uses their difference;
-* an undecided ``where`` is enclosed branch by branch: the then-branch on the
-  points where the condition can hold, the else-branch on those where it can
-  fail. The condition's operands are narrowed to each side and the narrowing is
-  propagated back through sums, constant factors, negation and min/max to what
-  they are computed from (interval constraint propagation, HC4-revise), and the
-  branch is re-evaluated. This is what keeps the arbitration exact in intervals:
-  "the cage does not intervene" means the policy's own brake already exceeds
-  the cage's demand, so its throttle is 0 whenever the demand is positive;
-* every floating-point result is rounded outward (``nextafter``), and a linear
-  combination is widened by a bound on its rounding error, so each enclosure
-  contains the exact real value.
-
-Between steps the union is *split* where precision is needed (a box whose
-image leaves a cage decision undecided, or reaches gap <= 0, is bisected along
-its widest dimension, measured in cell widths, and mapped again, a few levels
-deep) and *merged* where it is not (boxes whose centres fall into the same
-cell of a grid are replaced by their hull), so the count of boxes stays near
-the count of occupied cells. Splitting covers a box by its halves and a hull
-covers its boxes, so the union still contains every reachable state: a proof
-here is a proof of the exact real-arithmetic model, with the same meaning as
-:class:`~cageverify.analysis.bmc.BmcResult`'s ``proved``. A failure is not a
-counterexample (the union over-approximates); the caller reports it as unknown
-with the steps that were proved.
-
-:func:`prove` tries a small portfolio (:data:`PORTFOLIO`): a grid coarse in
-speed first (cheap; enough while the host is moving), then one fine at low
-speed with case splits on the stop clamp, for a host that comes to rest and may
-crawl off again (at rest TH = TTC = +inf, so a TH/TTC cage brakes nothing there
-and the union has to follow the crawl). Measured on this machine
-(``bench/bench_bmc.py``): the full-braking toy cage over a box of states to
-the horizon where both vehicles have stopped (107 steps) in about 3.5 s, and
-over 10 s (250 steps) from a point in about 5 s; the paper's cages are not
-proved for a whole grid cell within the envelope's budget.
+The states reachable at each step, for every action and lead acceleration, as a union
+of boxes over (gap, v, a, v_lead), mapped all at once through the traced step
+(:class:`~cageverify.analysis.step_graph.StepGraph`) in outward-rounded interval
+arithmetic, split where a cage decision is undecided and merged on a grid. If no box
+reaches gap <= 0 within the horizon, the exact real-arithmetic model is proved
+collision-free; a box that does is no counterexample (the union over-approximates).
+The design and its measured cost: docs/closed_loop.md.
 """
 
 from __future__ import annotations
@@ -65,7 +22,9 @@ from typing import Any
 
 import numpy as np
 
-from cageverify.analysis.bmc import STATE, InitialBox, Interval, StepGraph, _dependents
+from cageverify.analysis.interval import Interval
+from cageverify.analysis.query import STATE, InitialBox
+from cageverify.analysis.step_graph import StepGraph, dependents_of
 from cageverify.errors import InternalError
 
 _INF = math.inf
@@ -193,7 +152,7 @@ class _Form:
 
 
 class BatchGraph:
-    """The step graph prepared for vectorised interval evaluation (see the module docstring)."""
+    """The step graph prepared for vectorised interval evaluation (docs/closed_loop.md)."""
 
     def __init__(self, g: StepGraph) -> None:
         self.g = g
@@ -509,7 +468,7 @@ class BatchGraph:
                 local.pop(("sel", k), None)
             region: set[int] = set()
             for k in env:
-                region |= _dependents(self.g, k)
+                region |= dependents_of(self.g, k)
             order = [j for j in self.g.order if j in region and j in self.ancestors(branch)]
             self._run(order, local, m, frozenset(env))
             gl, gh = local[branch]
@@ -531,7 +490,7 @@ class BatchGraph:
 
     def _narrow(self, i: int, lo: Arr, hi: Arr, env: dict[int, Iv], base: Mapping[int, Any], feas: Arr,
                 depth: int) -> None:
-        """Narrow node i to [lo, hi] (per box) and propagate back (module docstring).
+        """Narrow node i to [lo, hi] (per box) and propagate back (docs/closed_loop.md, HC4-revise).
         ``feas`` is cleared where the narrowed enclosure is empty."""
         cur = env.get(i, base.get(i))
         node = self.g.nodes[i]
@@ -715,7 +674,7 @@ def pave(graph: StepGraph, box: InitialBox, inputs: Mapping[str, Interval], hori
          split_depth: int = 3, max_width: float = 4.0,
          initial_splits: tuple[int, int, int] = (2, 2, 2),
          progress: Callable[[int, int], None] | None = None) -> PavingResult:
-    """Prove steps 1..horizon_steps collision-free by paving (module docstring), or say
+    """Prove steps 1..horizon_steps collision-free by paving (docs/closed_loop.md), or say
     how far it got. ``inputs``: the enclosures of "action" and "a_lead". ``budget``: at
     most this many work units are spent (a box mapped through the step is one, a pass over
     the graph BATCH_COST more; work, never seconds:

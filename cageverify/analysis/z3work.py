@@ -21,15 +21,20 @@ Why each part:
   says the same thing for the same cause. (The prover's ``Budgeted`` arms one
   obligation's solver the same way; this class adds the own context, the
   translation and the push-aware arming the BMC unrolling needs.)
+
+Two helpers every z3 user of the analysis shares: :func:`z3_rational` (a rational as
+an exact z3 real) and :func:`model_fraction` (a model's value as a rational).
 """
 
 from __future__ import annotations
 
 import time
+from fractions import Fraction
 from typing import Any
 
 import z3
 
+from cageverify.errors import InternalError
 from cageverify.prover.engine import WALL_CLOCK_GUARD, budget_reason, classify_unknown
 
 GUARD_REASON = WALL_CLOCK_GUARD
@@ -137,4 +142,23 @@ class BudgetedSolver:
         return r
 
 
-__all__ = ["GUARD_REASON", "BudgetedSolver"]
+def z3_rational(x: Fraction) -> z3.ArithRef:
+    """The exact z3 real of a rational."""
+    return z3.RealVal(f"{x.numerator}/{x.denominator}")
+
+
+def model_fraction(m: z3.ModelRef, t: z3.ExprRef) -> Fraction:
+    """The value of ``t`` in the model ``m`` as an exact rational (an algebraic one within
+    10^-30), ``t`` translated into the model's context first."""
+    if t.ctx != m.ctx:  # the model comes from a solver in its own context (BudgetedSolver)
+        t = t.translate(m.ctx)
+    val = m.eval(t, model_completion=True)
+    if z3.is_rational_value(val):
+        return Fraction(val.numerator_as_long(), val.denominator_as_long())
+    if z3.is_algebraic_value(val):
+        ap = val.approx(30)
+        return Fraction(ap.numerator_as_long(), ap.denominator_as_long())
+    raise InternalError(f"unexpected model value {val} for {t}")
+
+
+__all__ = ["GUARD_REASON", "BudgetedSolver", "model_fraction", "z3_rational"]

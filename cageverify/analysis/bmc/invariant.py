@@ -1,0 +1,285 @@
+"""Inductive invariants of the caged closed loop: the unbounded tool, by one-step induction.
+
+A candidate (:class:`InvariantCandidate`, written once over the ops interface) and a
+domain are checked exactly in nonlinear real arithmetic (z3's nlsat) by
+:func:`check_invariant`: PROVED means no collision ever from any state inside; a
+violation is replayed one step in exact rationals.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from fractions import Fraction
+from typing import Any
+
+import z3
+
+from cageverify.analysis.query import (
+    INPUTS,
+    LOOP_OUTPUT_KEYS,
+    STATE,
+    BmcInputError,
+    LeadBounds,
+    check_friction,
+    parse_fraction,
+)
+from cageverify.analysis.z3work import BudgetedSolver, model_fraction, z3_rational
+from cageverify.ops import ExactOps, Z3Ops
+from cageverify.prover.engine import Verdict
+from cageverify.sim.dynamics import VehicleParams
+from cageverify.sim.lead import LeadParams
+from cageverify.sim.loop import RewardParams, closed_loop
+from cageverify.spec import CageSpec
+
+
+class _Z3Presentation(Z3Ops):
+    """Z3Ops plus ``posinf`` for :func:`closed_loop`'s presentation outputs (``th_s``,
+    ``ttc_s``): a free real, never asserted (only the state outputs are used)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self._n = 0
+
+    def posinf(self) -> Any:
+        self._n += 1
+        return z3.Real(f"presentation_inf#{self._n}")
+
+
+#: holds(ops, gap, v, a, v_lead) -> a boolean of that backend
+InvariantFn = Callable[[Any, Any, Any, Any, Any], Any]
+
+
+@dataclass(frozen=True)
+class InvariantCandidate:
+    """A candidate invariant written once over the ops interface (z3 and exact rationals)."""
+
+    name: str
+    description: str
+    holds: InvariantFn
+
+
+@dataclass(frozen=True)
+class InvariantDomain:
+    """The region the induction ranges over, as (lo, hi) bounds with None for unbounded;
+    it is part of the invariant checked, so it must itself be preserved. Default: gap > 0,
+    non-negative speeds (the scripted lead has no speed cap) and a_host <= 4 m/s^2, the
+    default car's F_max / m, which the lag preserves (a' = 0.8 a + 0.2 a_cmd with
+    a_cmd <= F_max / m; the stop rule only raises a towards 0)."""
+
+    v_host_mps: tuple[Fraction | None, Fraction | None] = (Fraction(0), None)
+    v_lead_mps: tuple[Fraction | None, Fraction | None] = (Fraction(0), None)
+    a_host_mps2: tuple[Fraction | None, Fraction | None] = (None, Fraction(4))
+
+    def __post_init__(self) -> None:
+        for n in ("v_host_mps", "v_lead_mps", "a_host_mps2"):
+            raw = getattr(self, n)
+            if not isinstance(raw, tuple | list) or len(raw) != 2:
+                raise BmcInputError(None, f"domain.{n}", "expected a (lo, hi) pair, None for unbounded")
+            lo = None if raw[0] is None else parse_fraction(raw[0], f"domain.{n}")
+            hi = None if raw[1] is None else parse_fraction(raw[1], f"domain.{n}")
+            if lo is not None and hi is not None and lo > hi:
+                raise BmcInputError(None, f"domain.{n}", f"empty interval: {lo} > {hi}")
+            object.__setattr__(self, n, (lo, hi))
+
+    def holds(self, ops: Any, gap: Any, v: Any, a: Any, v_lead: Any) -> Any:
+        c = ops.const
+        out = ops.lt(c(Fraction(0)), gap)
+        for x, (lo, hi) in ((v, self.v_host_mps), (v_lead, self.v_lead_mps), (a, self.a_host_mps2)):
+            if lo is not None:
+                out = ops.and_(out, ops.le(c(lo), x))
+            if hi is not None:
+                out = ops.and_(out, ops.le(x, c(hi)))
+        return out
+
+
+def headway_candidate(headway_s: object, margin_m: object = 0) -> InvariantCandidate:
+    """gap >= h v + margin: a constant-headway invariant (linear)."""
+    h, g0 = parse_fraction(headway_s, "headway_s"), parse_fraction(margin_m, "margin_m")
+
+    def holds(ops: Any, gap: Any, v: Any, a: Any, v_lead: Any) -> Any:
+        c = ops.const
+        return ops.le(ops.add(ops.mul(c(h), v), c(g0)), gap)
+
+    return InvariantCandidate(f"headway({h}, {g0})", f"gap >= {h} v + {g0} m", holds)
+
+
+def stopping_candidate(friction: object, lead: LeadBounds | None = None, params: VehicleParams | None = None,
+                       margin_m: object = 1) -> InvariantCandidate:
+    """An RSS-style candidate, exact for the discrete dynamics under full braking.
+
+    With rho = 1 - dt/tau the lag gives a_k - c = rho^k (a_0 - c) for a constant
+    command c <= -mu g, so the host's speed stays below the ramp V + c k dt with
+
+        V = v + t_l max(a + mu g, 0),  t_l = tau - dt   (= dt rho / (1 - rho))
+
+    (V = 0 for a host at rest), and one step of full braking lowers V by at least
+    mu g dt. Its stopping distance is at most D_host = V^2 / (2 mu g) + V dt / 2,
+    which falls by at least the distance driven in the step. The lead, braking at
+    most d = min(-a_min, mu g), drives at least D_lead = v_lead^2 / (2 d) - v_lead dt / 2
+    before it stops. The candidate is gap + D_lead >= D_host + margin.
+    """
+    lb = lead or LeadBounds()
+    p = params or VehicleParams()
+    mu = check_friction(friction)
+    mu_g = mu * p.gravity_mps2
+    d = min(-lb.a_min_mps2, mu_g)
+    if d <= 0:
+        raise BmcInputError(None, "lead.a_min_mps2", "the stopping candidate needs a lead that brakes")
+    t_l = p.actuator_lag_s - p.dt_s
+    dt = p.dt_s
+    g0 = parse_fraction(margin_m, "margin_m")
+
+    def holds(ops: Any, gap: Any, v: Any, a: Any, v_lead: Any) -> Any:
+        c = ops.const
+        zero = c(Fraction(0))
+        big_v = ops.where(ops.lt(zero, v),
+                          ops.add(v, ops.mul(c(t_l), ops.maximum(ops.add(a, c(mu_g)), zero))), zero)
+        d_host = ops.add(ops.mul(c(1 / (2 * mu_g)), ops.mul(big_v, big_v)), ops.mul(c(dt / 2), big_v))
+        d_lead = ops.sub(ops.mul(c(1 / (2 * d)), ops.mul(v_lead, v_lead)), ops.mul(c(dt / 2), v_lead))
+        return ops.le(ops.add(d_host, c(g0)), ops.add(gap, d_lead))
+
+    return InvariantCandidate(
+        f"stopping(mu={mu}, d={d}, margin={g0})",
+        f"gap + v_lead^2/(2*{d}) - v_lead*{dt / 2} >= V^2/(2*{mu_g}) + V*{dt / 2} + {g0} m, "
+        f"V = v + {t_l}*max(a + {mu_g}, 0) (0 at rest)", holds)
+
+
+#: [z3 resource units] default work budget of one induction check (all its checks together)
+INVARIANT_RLIMIT = 20_000_000
+
+
+@dataclass(frozen=True)
+class InvariantResult:
+    verdict: Verdict
+    candidate: str
+    description: str
+    friction: Fraction
+    reason: str | None
+    seconds: float
+    counterexample: Mapping[str, str] | None = None  # exact state and inputs of a one-step violation
+    reproducible: bool = True  # False when the wall-clock guard cut it short
+    rlimit: int = INVARIANT_RLIMIT  # the z3 work budget it ran under
+    rlimit_used: int = 0
+
+    @property
+    def statement(self) -> str:
+        if self.verdict is Verdict.PROVED:
+            return (f"proved: every state with ({self.description}) and in the domain stays so after one "
+                    f"step for every action in [-1, 1] and lead acceleration in the bounds, at mu = {self.friction}, "
+                    f"and every such state has gap > 0: no collision, ever, from inside it")
+        if self.verdict is Verdict.REFUTED:
+            return (f"refuted: {self.reason}; the candidate is not inductive (the violating state need not be "
+                    f"reachable: this refutes the candidate, not the cage)")
+        return f"{self.verdict.value}: {self.reason}"
+
+    def to_json(self) -> dict[str, Any]:
+        return {"verdict": self.verdict.value, "candidate": self.candidate, "description": self.description,
+                "friction": str(self.friction), "reason": self.reason, "seconds": round(self.seconds, 4),
+                "counterexample": None if self.counterexample is None else dict(self.counterexample),
+                "reproducible": self.reproducible, "budget": {"z3_rlimit": self.rlimit},
+                "work": {"z3_rlimit": self.rlimit_used}, "statement": self.statement}
+
+
+def _nra_tactic(ctx: z3.Context) -> z3.Tactic:
+    """nlsat after removing the if-then-else terms (max, min, where) the rules produce."""
+    return z3.Then("simplify", "propagate-values", "elim-term-ite", "simplify", "qfnra-nlsat", ctx=ctx)
+
+
+
+def check_invariant(spec: CageSpec, candidate: InvariantCandidate, friction: object, *,
+                    domain: InvariantDomain | None = None, lead: LeadBounds | None = None,
+                    params: VehicleParams | None = None, rlimit: int = INVARIANT_RLIMIT,
+                    guard_s: float | None = None) -> InvariantResult:
+    """One-step induction, exact (nonlinear real arithmetic, z3's nlsat): is
+    I = candidate AND domain preserved by :func:`closed_loop` under every action and
+    lead acceleration, and does I imply gap > 0? PROVED is unbounded: no collision
+    ever from any state in I. A violation is replayed one step in exact rationals
+    (:class:`~cageverify.ops.ExactOps`); one that does not replay is an ERROR."""
+    start = time.perf_counter()
+    mu = check_friction(friction)
+    dom = domain or InvariantDomain()
+    lb = lead or LeadBounds()
+    p = params or VehicleParams()
+    ops = _Z3Presentation()
+    s0 = {n: z3.Real(f"{n}@0") for n in STATE}
+    u0 = {n: z3.Real(f"{n}@0") for n in INPUTS}
+
+    def inv(o: Any, st: Mapping[str, Any]) -> Any:
+        args = (st["gap"], st["v"], st["a"], st["v_lead"])
+        return o.and_(candidate.holds(o, *args), dom.holds(o, *args))
+
+    def done(verdict: Verdict, reason: str | None, cex: Mapping[str, str] | None = None) -> InvariantResult:
+        return InvariantResult(verdict, candidate.name, candidate.description, mu, reason,
+                               time.perf_counter() - start, cex, reproducible=not solver.guard_hit,
+                               rlimit=rlimit, rlimit_used=solver.used)
+
+    c = ops.const
+    out = closed_loop(ops, spec, p, RewardParams(), s0["gap"], s0["v"], s0["a"], s0["v_lead"], u0["action"],
+                      u0["a_lead"], c(Fraction(1)), c(mu), c(Fraction(1)), lead=LeadParams())
+    s1 = {n: out[LOOP_OUTPUT_KEYS[n]] for n in STATE}
+    inputs = [u0["action"] >= -1, u0["action"] <= 1,
+              u0["a_lead"] >= z3_rational(lb.a_min_mps2), u0["a_lead"] <= z3_rational(lb.a_max_mps2)]
+    here = inv(ops, s0)
+    solver = BudgetedSolver(rlimit, guard_deadline=None if guard_s is None else start + guard_s,
+                            tactic=_nra_tactic)
+    solver.add(here)
+    r = solver.check()
+    if r == z3.unsat:
+        return done(Verdict.UNKNOWN, "vacuous: no state satisfies the candidate within the domain")
+    if r == z3.unknown:
+        return done(Verdict.UNKNOWN, f"on the premises: {solver.reason}")
+    for what, goal, with_step in (("a sufficient condition for gap > 0", s0["gap"] > 0, False),
+                                  ("preserved by one step", inv(ops, s1), True)):
+        solver.push()
+        if with_step:
+            solver.add(*inputs)
+        solver.add(z3.Not(goal))
+        r = solver.check()
+        if r == z3.unknown:
+            return done(Verdict.UNKNOWN, f"whether the candidate {what}: {solver.reason}")
+        if r == z3.sat:
+            m = solver.model()
+            vals = {n: model_fraction(m, s0[n]) for n in STATE}
+            vals.update({n: model_fraction(m, u0[n]) for n in INPUTS})
+            cex = {k: str(v) for k, v in vals.items()}
+            problem = _replay_step(spec, candidate, dom, mu, p, vals, with_step)
+            if problem is None:
+                return done(Verdict.REFUTED, f"the candidate is not {what}: violated at {cex}", cex)
+            return done(Verdict.ERROR, f"internal error: z3's violation does not replay exactly ({problem})", cex)
+        solver.pop()
+    return done(Verdict.PROVED, None)
+
+
+def _replay_step(spec: CageSpec, candidate: InvariantCandidate, dom: InvariantDomain, mu: Fraction,
+                 p: VehicleParams, vals: Mapping[str, Fraction], with_step: bool) -> str | None:
+    """None if the exact one-step evaluation confirms the violation, else why not."""
+    ex = ExactOps()
+    st = [vals[n] for n in STATE]
+    if not (candidate.holds(ex, *st) and dom.holds(ex, *st)):
+        return "the state is not inside the candidate"
+    if not with_step:
+        return None if st[0] <= 0 else "the state has gap > 0"
+    if not -1 <= vals["action"] <= 1:
+        return "the action is outside [-1, 1]"
+
+    class _ExactPresentation(ExactOps):
+        def posinf(self) -> Any:
+            return math.inf
+
+    eo = _ExactPresentation()
+    out = closed_loop(eo, spec, p, RewardParams(), st[0], st[1], st[2], st[3], vals["action"], vals["a_lead"],
+                      Fraction(1), mu, Fraction(1), lead=LeadParams())
+    nxt = [out[LOOP_OUTPUT_KEYS[n]] for n in STATE]
+    if candidate.holds(ex, *nxt) and dom.holds(ex, *nxt):
+        return "the successor is inside the candidate"
+    return None
+
+
+def render_invariant(result: InvariantResult) -> str:
+    """One invariant check as plain text."""
+    lines = [f"{result.candidate}: {result.verdict.value} ({result.seconds:.2f} s)",
+             f"candidate: {result.description}", result.statement]
+    return "\n".join(lines) + "\n"
