@@ -354,7 +354,7 @@ def check_ledger(evidence_dir: str | Path, checks: Sequence[LedgerCheck], ledger
     out = [Check(c.id, Verdict.PASS if c.ok else Verdict.FAIL, "; ".join(c.problems)) for c in checks]
     ok = sum(c.ok for c in checks)
     verdict = Verdict.PASS if checks and ok == len(checks) else Verdict.FAIL
-    about: dict[str, str | Path] = {"ledger": d / "ledger.json", **_code("prover/__init__.py",
+    about: dict[str, str | Path] = {"ledger": d / "ledger.json", **_code("prover/__init__.py", "prover/ledger.py",
                                                                          "prover/engine.py")}
     if (d / "smtlib").is_dir():
         about["smtlib"] = d / "smtlib"

@@ -45,7 +45,7 @@ def test_a_write_killed_while_the_new_ledger_is_assembled_leaves_the_old_one_who
         reports: dict, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     write_ledger(*reports["paper"], tmp_path)
     before = (tmp_path / "ledger.json").read_bytes()
-    real = prover.atomic_write_text
+    real = prover.ledger.atomic_write_text
     calls = {"n": 0}
 
     def dies_on_the_third(path: Path | str, text: str) -> None:
@@ -54,10 +54,10 @@ def test_a_write_killed_while_the_new_ledger_is_assembled_leaves_the_old_one_who
             raise KeyboardInterrupt  # as a kill would, halfway through the files
         real(path, text)
 
-    monkeypatch.setattr(prover, "atomic_write_text", dies_on_the_third)
+    monkeypatch.setattr(prover.ledger, "atomic_write_text", dies_on_the_third)
     with pytest.raises(KeyboardInterrupt):
         write_ledger(*reports["toy"], tmp_path)
-    monkeypatch.setattr(prover, "atomic_write_text", real)
+    monkeypatch.setattr(prover.ledger, "atomic_write_text", real)
     assert (tmp_path / "ledger.json").read_bytes() == before
     recover_ledger(tmp_path)  # an incomplete pending ledger is dropped
     assert not (tmp_path / PENDING).exists()

@@ -180,7 +180,8 @@ def test_check_ledger_records_each_query_and_a_tampered_file_fails(root: Path) -
     assert rec.id == "EV-check-ledger-clean" and rec.kind is Kind.CHECK_LEDGER
     assert rec.verdict is Verdict.PASS and [c.name for c in rec.checks] == [r.id for r in rep.results]
     assert rec.figures == {"queries": len(rep.results), "agreed": len(rep.results), "disagreed": 0}
-    assert set(rec.about) == {"ledger", "smtlib", "code.prover.__init__", "code.prover.engine"}
+    assert set(rec.about) == {"ledger", "smtlib", "code.prover.__init__", "code.prover.ledger",
+                             "code.prover.engine"}
     smt = ledger / "smtlib" / "TH.range.smt2"
     smt.write_text(smt.read_text() + "\n; tampered\n")
     assert ev.status(rec, root).state is State.STALE
