@@ -356,7 +356,7 @@ def _close(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     return same
 
 
-def _accumulate(acc: _Acc, spec: CageSpec, cols: dict[str, np.ndarray], res: runtime.Result) -> None:
+def _accumulate(acc: _Acc, spec: CageSpec, cols: dict[str, np.ndarray], res: runtime.CageResult) -> None:
     gap, vrel = cols["gap_m"], cols["v_host_mps"] - cols["v_lead_mps"]
     th, ttc = res.time_headway_s, res.time_to_collision_s
     acc.n += gap.size

@@ -742,7 +742,7 @@ def envelope(
     from cageverify import spec as specmod
     from cageverify.analysis import bmc as bmcmod
     from cageverify.analysis import envelope as envmod
-    from cageverify.prover.engine import Verdict
+    from cageverify.prover.engine import ProofVerdict
 
     _writable_dir(out_dir, "--out")
     steps = max(1, round(horizon * 25))  # the paper's 25 Hz
@@ -785,7 +785,7 @@ def envelope(
                     print(envmod.render_standstill(still), end="")
                 err.print(f"wrote {out_dir}/envelope.json, envelope.png" + (", standstill.json" if still else ""),
                           highlight=False, markup=False)
-            verdicts = [c.verdict for c in result.cells] + [Verdict(r["verdict"]) for r in still]
+            verdicts = [c.verdict for c in result.cells] + [ProofVerdict(r["verdict"]) for r in still]
             if evidence:
                 from cageverify import records
 
@@ -793,7 +793,7 @@ def envelope(
                 checks = [{"name": f"standstill at mu {float(Fraction(r['friction'])):g}", "verdict": r["verdict"],
                            "detail": envmod.render_standstill([r]).splitlines()[1].strip()} for r in still]
                 _evidence(records.envelope, evidence, out_dir / "envelope.json",
-                          {v.value: counts.get(v, 0) for v in Verdict} | {"cells": len(result.cells),
+                          {v.value: counts.get(v, 0) for v in ProofVerdict} | {"cells": len(result.cells),
                                                                            "checks": checks},
                           spec=cages, command=sys.argv,
                           images={str(out_dir / "envelope.png"): "the envelope: proved, refuted, unknown cells"},
@@ -803,9 +803,9 @@ def envelope(
                           and all(r.get("reproducible", True) for r in still))
     except InputError as e:
         _fail(e)
-    if Verdict.ERROR in verdicts:
+    if ProofVerdict.ERROR in verdicts:
         raise typer.Exit(3)
-    raise typer.Exit(1 if Verdict.REFUTED in verdicts else 3 if Verdict.UNKNOWN in verdicts else 0)
+    raise typer.Exit(1 if ProofVerdict.REFUTED in verdicts else 3 if ProofVerdict.UNKNOWN in verdicts else 0)
 
 
 def _keyvals(text: str, option: str, keys: tuple[str, ...]) -> dict[str, Fraction]:

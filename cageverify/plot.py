@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 
 from cageverify import runtime
-from cageverify.prover import Verdict, prove
+from cageverify.prover import ProofVerdict, prove
 from cageverify.spec import Cage, CageSpec
 
 _UNITS = {"time_headway": "TH [s]", "time_to_collision": "TTC [s]"}
@@ -45,7 +45,7 @@ def plot_spec(spec: CageSpec, out: str | Path, *, check_jumps: bool = True) -> l
     if check_jumps:
         report = prove(spec, only=lambda oid: oid.endswith(".continuity"))
         for r in report.results:
-            if r.verdict is Verdict.REFUTED and r.counterexample:
+            if r.verdict is ProofVerdict.REFUTED and r.counterexample:
                 name = r.id.removesuffix(".continuity")
                 cex = r.counterexample
                 p, left, right = cex[f"{name}.metric"], cex["left"], cex["right"]

@@ -31,7 +31,7 @@ COMPILED_MIN_BATCH = 50_000
 
 
 @dataclass(frozen=True)
-class Result:
+class CageResult:
     """Per-sample outputs, all arrays (or tensors) of the input's shape.
 
     ``time_headway_s`` and ``time_to_collision_s`` hold ``inf`` where the metric
@@ -55,7 +55,7 @@ def _is_torch(x: Any) -> bool:
 
 
 def evaluate(spec: CageSpec, gap_m: Any, v_host_mps: Any, v_lead_mps: Any, action: Any, *,
-             backend: str = "auto") -> Result:
+             backend: str = "auto") -> CageResult:
     """Evaluate the spec on a batch. Torch tensors in give torch tensors out
     (same dtype and device); anything else is taken as numpy (float64 unless
     the inputs are already a float array of another width).
@@ -80,7 +80,7 @@ def _float_arrays(*xs: Any) -> tuple[np.ndarray, ...]:
     return tuple(np.broadcast_arrays(*arrs))
 
 
-def _evaluate_numpy(spec: CageSpec, gap: Any, vh: Any, vl: Any, act: Any, backend: str) -> Result:
+def _evaluate_numpy(spec: CageSpec, gap: Any, vh: Any, vl: Any, act: Any, backend: str) -> CageResult:
     gap, vh, vl, act = _float_arrays(gap, vh, vl, act)
     shape = gap.shape
     flat = [np.ascontiguousarray(x).reshape(-1) for x in (gap, vh, vl, act)]
@@ -119,7 +119,7 @@ def _evaluate_numpy(spec: CageSpec, gap: Any, vh: Any, vl: Any, act: Any, backen
     def r(x: np.ndarray) -> np.ndarray:
         return x.reshape(shape)
 
-    return Result(
+    return CageResult(
         time_headway_s=r(out_f["th"]), time_to_collision_s=r(out_f["ttc"]),
         cage_brake={k: r(v) for k, v in out_c.items()},
         demand=r(out_f["demand"]), throttle=r(out_f["throttle"]), brake=r(out_f["brake"]),
@@ -128,7 +128,7 @@ def _evaluate_numpy(spec: CageSpec, gap: Any, vh: Any, vl: Any, act: Any, backen
 
 
 def _packed(ops: Any, spec: CageSpec, gap: Any, vh: Any, vl: Any, act: Any) -> list[Any]:
-    """The Result fields in :func:`_field_order`, as one flat list (for the kernel)."""
+    """The CageResult fields in :func:`_field_order`, as one flat list (for the kernel)."""
     ev = rules.evaluate(ops, spec, gap, vh, vl, act)
     th = ev.metrics[Metric.TIME_HEADWAY]
     ttc = ev.metrics[Metric.TIME_TO_COLLISION]
@@ -152,7 +152,7 @@ def _kernel_for(spec: CageSpec) -> Any:
     return fn
 
 
-def _evaluate_compiled(spec: CageSpec, flat: list[np.ndarray], shape: tuple[int, ...]) -> Result:
+def _evaluate_compiled(spec: CageSpec, flat: list[np.ndarray], shape: tuple[int, ...]) -> CageResult:
     # numba compiles a separate specialisation for read-only arrays (e.g. zero-copy
     # Arrow columns); a copy is cheaper than that compilation
     flat = [x if x.flags.writeable else x.copy() for x in flat]
@@ -164,12 +164,12 @@ def _evaluate_compiled(spec: CageSpec, flat: list[np.ndarray], shape: tuple[int,
     th, ttc, *rest = (x.reshape(shape) for x in floats)
     cages, (demand, throttle, brake, action) = rest[:len(names)], rest[len(names):]
     intervened, fault = (x.reshape(shape) for x in bools)
-    return Result(time_headway_s=th, time_to_collision_s=ttc, cage_brake=dict(zip(names, cages, strict=True)),
+    return CageResult(time_headway_s=th, time_to_collision_s=ttc, cage_brake=dict(zip(names, cages, strict=True)),
                   demand=demand, throttle=throttle, brake=brake, action=action,
                   intervened=intervened, fault=fault)
 
 
-def _evaluate_torch(spec: CageSpec, gap: Any, vh: Any, vl: Any, act: Any) -> Result:
+def _evaluate_torch(spec: CageSpec, gap: Any, vh: Any, vl: Any, act: Any) -> CageResult:
     import torch
 
     ref = gap
@@ -182,7 +182,7 @@ def _evaluate_torch(spec: CageSpec, gap: Any, vh: Any, vl: Any, act: Any) -> Res
     th = ev.metrics[Metric.TIME_HEADWAY]
     ttc = ev.metrics[Metric.TIME_TO_COLLISION]
     arb = ev.arbitration
-    return Result(
+    return CageResult(
         time_headway_s=torch.where(th.infinite, inf, th.value),
         time_to_collision_s=torch.where(ttc.infinite, inf, ttc.value),
         cage_brake=dict(ev.cage_brakes), demand=arb.demand, throttle=arb.throttle,

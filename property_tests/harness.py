@@ -12,7 +12,7 @@ from cageverify import runtime
 from cageverify.spec import CageSpec
 from property_tests.strategies import Sample, Width
 
-#: the float outputs of a runtime.Result, besides the per-cage demands
+#: the float outputs of a runtime.CageResult, besides the per-cage demands
 FLOAT_FIELDS = ("time_headway_s", "time_to_collision_s", "demand", "throttle", "brake", "action")
 BOOL_FIELDS = ("intervened", "fault")
 
@@ -31,11 +31,11 @@ def columns(batch: Sequence[Sample], width: Width = 64) -> tuple[np.ndarray, ...
                 np.array([s.action for s in batch], dt))
 
 
-def run_numpy(cages: CageSpec, batch: Sequence[Sample], width: Width = 64) -> runtime.Result:
+def run_numpy(cages: CageSpec, batch: Sequence[Sample], width: Width = 64) -> runtime.CageResult:
     return runtime.evaluate(cages, *columns(batch, width))
 
 
-def run_torch(cages: CageSpec, batch: Sequence[Sample], width: Width = 64) -> runtime.Result:
+def run_torch(cages: CageSpec, batch: Sequence[Sample], width: Width = 64) -> runtime.CageResult:
     import torch
 
     dt = torch.float32 if width == 32 else torch.float64
@@ -48,7 +48,7 @@ def as_numpy(x: Any) -> np.ndarray:
     return np.asarray(x)
 
 
-def row(res: runtime.Result, i: int) -> dict[str, Any]:
+def row(res: runtime.CageResult, i: int) -> dict[str, Any]:
     """Sample ``i`` of a result as Python values (cage demands under ``cage:<name>``)."""
     out: dict[str, Any] = {k: float(as_numpy(getattr(res, k)).reshape(-1)[i]) for k in FLOAT_FIELDS}
     out.update({k: bool(as_numpy(getattr(res, k)).reshape(-1)[i]) for k in BOOL_FIELDS})
@@ -81,7 +81,7 @@ def float_eq(a: float, b: float) -> bool:
     return a == b or (math.isnan(a) and math.isnan(b))
 
 
-def outputs(res: runtime.Result) -> dict[str, np.ndarray]:
+def outputs(res: runtime.CageResult) -> dict[str, np.ndarray]:
     """Every output of a result as a flat numpy array (cage demands as ``cage:<name>``)."""
     out = {k: as_numpy(getattr(res, k)).reshape(-1) for k in FLOAT_FIELDS + BOOL_FIELDS}
     out.update({f"cage:{k}": as_numpy(v).reshape(-1) for k, v in res.cage_brake.items()})

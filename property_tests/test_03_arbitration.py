@@ -114,7 +114,7 @@ def test_transparency(sc: Scenario) -> None:
 @examples(1.0)
 def test_exclusive_pedals(sc: Scenario) -> None:
     """arbitration.exclusive_pedals: never throttle > 0 and brake > 0 together;
-    and the applied command is throttle - brake (the Result's convention)."""
+    and the applied command is throttle - brake (the CageResult's convention)."""
     res = run_numpy(sc.cages, sc.batch)
     for i in range(len(sc.batch)):
         r = row(res, i)

@@ -28,7 +28,7 @@ from hypothesis import example, given
 from hypothesis import strategies as st
 
 from cageverify import prover, runtime
-from cageverify.prover import Verdict
+from cageverify.prover import ProofVerdict
 from cageverify.prover.engine import Counterexample
 from cageverify.prover.obligations import semantics_risk_monotone
 from cageverify.spec import Cage, CageSpec, Metric
@@ -281,7 +281,7 @@ _PER_CAGE: dict[str, tuple[Callable[[Cage], bool], Callable[[CageSpec, Cage], bo
 }
 
 
-def _cex_violates(cages: CageSpec, r: prover.Result) -> bool:
+def _cex_violates(cages: CageSpec, r: prover.ObligationResult) -> bool:
     """Replayed here, exactly: does the counterexample violate the obligation's statement?"""
     cex = r.counterexample
     if cex is None:
@@ -296,7 +296,7 @@ def _cex_violates(cages: CageSpec, r: prover.Result) -> bool:
     return False  # the arbitration holds for every spec: no counterexample is genuine
 
 
-def check_result(cages: CageSpec, r: prover.Result) -> None:
+def check_result(cages: CageSpec, r: prover.ObligationResult) -> None:
     """One verdict against the oracle's decision, sampling and an independent replay.
 
     An ERROR verdict is checked for soundness too (its counterexample must be
@@ -305,32 +305,32 @@ def check_result(cages: CageSpec, r: prover.Result) -> None:
     """
     what = f"{r.id}: {r.verdict.value} ({r.reason}); counterexample {r.counterexample}"
     head, _, kind = r.id.partition(".")
-    refuted = r.verdict in (Verdict.REFUTED, Verdict.ERROR)
+    refuted = r.verdict in (ProofVerdict.REFUTED, ProofVerdict.ERROR)
     if refuted:
         assert _cex_violates(cages, r), what
     if kind in _PER_CAGE:
         cage = cages.cage(head)
         decide, sampled_ok = _PER_CAGE[kind]
         holds = decide(cage)
-        assert (r.verdict is Verdict.PROVED) if holds else refuted, what
+        assert (r.verdict is ProofVerdict.PROVED) if holds else refuted, what
         if holds:
             assert sampled_ok(cages, cage), what
     elif head == "arbitration":
         # the arbitration holds for every spec; transparency is vacuous (UNKNOWN) iff no
         # finite state has every demand <= 1, since b_pi <= 1
         if r.id == "arbitration.transparency" and not oracle.quiet_state_exists(cages):
-            assert r.verdict is Verdict.UNKNOWN and (r.reason or "").startswith("vacuous"), what
+            assert r.verdict is ProofVerdict.UNKNOWN and (r.reason or "").startswith("vacuous"), what
         else:
-            assert r.verdict is Verdict.PROVED, what
+            assert r.verdict is ProofVerdict.PROVED, what
             assert _arbitration_sampled_ok(cages, r.id), what
     elif r.id == "semantics.ttc_opening_gap":
         holds = oracle.ttc_opening_gap_holds(cages)
-        assert (r.verdict is Verdict.PROVED) if holds else refuted, what
+        assert (r.verdict is ProofVerdict.PROVED) if holds else refuted, what
         if holds:
             assert _opening_sampled_ok(cages), what
     elif r.id == "semantics.risk_monotone":
         # nonlinear (gap / v): z3 may answer unknown; a proof must hold up under sampling
-        if r.verdict is Verdict.PROVED:
+        if r.verdict is ProofVerdict.PROVED:
             assert _risk_monotone_sampled_ok(cages), what
     else:
         raise AssertionError(f"obligation {r.id} has no check here: add one")
@@ -392,8 +392,8 @@ def test_bundled_verdicts() -> None:
     (brake 1/5 on the bound, 0 just past it): a finding about eq. (11)."""
     report = prover.prove(BUNDLED)
     verdicts = {r.id: r.verdict for r in report.results}
-    assert verdicts.pop("TH.continuity") is Verdict.REFUTED
-    assert set(verdicts.values()) == {Verdict.PROVED}, verdicts
+    assert verdicts.pop("TH.continuity") is ProofVerdict.REFUTED
+    assert set(verdicts.values()) == {ProofVerdict.PROVED}, verdicts
     cex = report.result("TH.continuity").counterexample
     assert cex is not None and cex["TH.metric"] == F(8, 5)
     assert (cex["left"], cex["right"]) == (F(1, 5), F(0))
@@ -425,4 +425,4 @@ def test_prover_never_reports_an_internal_error(text: str) -> None:
     with fixed seeds, so the model z3 returns no longer depends on what ran before
     in the process; the replay test below pins the underlying defect anyway.)"""
     for r in prover.prove(load(text)).results:
-        assert r.verdict is not Verdict.ERROR, f"{r.id}: {r.reason}; counterexample {r.counterexample}"
+        assert r.verdict is not ProofVerdict.ERROR, f"{r.id}: {r.reason}; counterexample {r.counterexample}"

@@ -1,4 +1,5 @@
-"""The layers of docs/architecture.md hold, and the contracts that say so can fail.
+"""The layers of docs/architecture.md hold, and the contracts that say so can fail; no two
+public classes of the package share a name.
 
 ``make lint`` runs ``lint-imports`` on the checkout; here the same contracts run on a copy
 of the package into which one forbidden import was written, and must refuse it.
@@ -6,9 +7,11 @@ of the package into which one forbidden import was written, and must refuse it.
 
 from __future__ import annotations
 
+import ast
 import shutil
 import subprocess
 import sys
+from collections import defaultdict
 from pathlib import Path
 
 import pytest
@@ -54,3 +57,14 @@ def test_a_forbidden_import_breaks_a_contract(checkout: Path, tmp_path: Path, mo
     assert got.returncode != 0, got.stdout[-3000:]
     broken = [ln for ln in got.stdout.splitlines() if " BROKEN" in ln]
     assert broken and any(says in ln for ln in broken), got.stdout[-3000:]
+
+
+def test_no_public_class_name_is_defined_twice() -> None:
+    """One name, one meaning: evidence's Verdict, Kind and State are the only ones of their
+    names (the prover's is ProofVerdict, the vehicle's VehicleState, ...)."""
+    where: dict[str, list[str]] = defaultdict(list)
+    for path in sorted((REPO / "cageverify").rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, ast.ClassDef) and not node.name.startswith("_"):
+                where[node.name].append(f"{path.relative_to(REPO)}:{node.lineno}")
+    assert not {name: at for name, at in where.items() if len(at) > 1}

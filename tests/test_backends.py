@@ -1,5 +1,5 @@
 """numpy and torch run the same rules: on the same float64 states they must agree
-bit for bit on every Result field; torch keeps the input's dtype and device."""
+bit for bit on every CageResult field; torch keeps the input's dtype and device."""
 
 from __future__ import annotations
 
@@ -78,7 +78,7 @@ def states() -> tuple[np.ndarray, ...]:
 
 
 @pytest.fixture(scope="module")
-def both(bundled: CageSpec, states: tuple[np.ndarray, ...]) -> tuple[runtime.Result, runtime.Result]:
+def both(bundled: CageSpec, states: tuple[np.ndarray, ...]) -> tuple[runtime.CageResult, runtime.CageResult]:
     """The bundled spec evaluated on the same states by numpy and by torch (float64)."""
     r_np = runtime.evaluate(bundled, *states)
     r_t = runtime.evaluate(bundled, *(torch.from_numpy(x.copy()) for x in states))
@@ -106,7 +106,7 @@ def bit_mismatch(a: np.ndarray, b: np.ndarray) -> str | None:
 
 
 @pytest.mark.parametrize("field", FIELDS)
-def test_numpy_and_torch_agree_bit_for_bit(both: tuple[runtime.Result, runtime.Result],
+def test_numpy_and_torch_agree_bit_for_bit(both: tuple[runtime.CageResult, runtime.CageResult],
                                            field: str) -> None:
     """Every field, every sample, every bit (NaN payloads and signs of zero included)."""
     r_np, r_t = both
@@ -115,7 +115,7 @@ def test_numpy_and_torch_agree_bit_for_bit(both: tuple[runtime.Result, runtime.R
 
 
 @pytest.mark.parametrize("cage", ["TH", "TTC"])
-def test_cage_brakes_agree_bit_for_bit(both: tuple[runtime.Result, runtime.Result], cage: str) -> None:
+def test_cage_brakes_agree_bit_for_bit(both: tuple[runtime.CageResult, runtime.CageResult], cage: str) -> None:
     """Each cage's own demand agrees too."""
     r_np, r_t = both
     assert set(r_np.cage_brake) == set(r_t.cage_brake) == {"TH", "TTC"}
@@ -123,7 +123,7 @@ def test_cage_brakes_agree_bit_for_bit(both: tuple[runtime.Result, runtime.Resul
     assert got is None, f"{cage}: {got}"
 
 
-def test_batch_exercises_every_branch(both: tuple[runtime.Result, runtime.Result]) -> None:
+def test_batch_exercises_every_branch(both: tuple[runtime.CageResult, runtime.CageResult]) -> None:
     """The agreement above means something: the batch hits faults, interventions,
     pass-through, infinite metrics, contact and the jump at TH = 1.6."""
     r_np, _ = both

@@ -34,7 +34,7 @@ from cageverify.analysis.bmc.encoding import symbol_at
 from cageverify.analysis.z3work import z3_rational
 from cageverify.errors import InputError
 from cageverify.ops import ExactOps
-from cageverify.prover.engine import Verdict
+from cageverify.prover.engine import ProofVerdict
 from cageverify.sim import scenario as scenmod
 from cageverify.sim.dynamics import VehicleParams
 from cageverify.sim.lead import LeadParams
@@ -167,7 +167,7 @@ def test_full_braking_cage_is_proved_for_a_box(full_brake: specmod.CageSpec) -> 
                 BmcConfig(horizon_steps=40, use_intervals=False, falsify=False, paving_budget=0,
                           z3_rlimit=200_000_000)):
         r = bmc.bmc(full_brake, box, MU, config=cfg)
-        assert r.verdict is Verdict.PROVED, r.reason
+        assert r.verdict is ProofVerdict.PROVED, r.reason
         assert r.proved_steps == 40 and r.counterexample is None
         assert "every initial state in the box" in r.statement and "1..40" in r.statement
     assert r.method == "z3"
@@ -182,7 +182,7 @@ def test_lag_alone_collides_when_the_lead_brakes_as_hard(full_brake: specmod.Cag
     box = InitialBox(v_host_mps=(Fraction(25), Fraction(25)), gap_m=(Fraction(2), Fraction(5, 2)))
     r = bmc.bmc(full_brake, box, MU, lead=LeadBounds(Fraction(-12), Fraction(2)),
                 config=BmcConfig(horizon_steps=150))
-    assert r.verdict is Verdict.REFUTED
+    assert r.verdict is ProofVerdict.REFUTED
     cex = r.counterexample
     assert cex is not None and r.replay is not None and r.replay.collided
     assert box.contains(Fraction(cex.gap_m), Fraction(cex.v_host_mps), Fraction(cex.v_lead_mps),
@@ -199,7 +199,7 @@ def test_never_braking_cage_is_refuted_by_the_obvious_counterexample(never_brake
     3.6 s = 90 steps, the lead still moving (it stops at 4.17 s)."""
     box = InitialBox.point(gap_m=50, v_host_mps=25, v_lead_mps=25)
     r = bmc.bmc(never_brake, box, MU, replay_dir=tmp_path / "cex")
-    assert r.verdict is Verdict.REFUTED and r.method == "falsifier"
+    assert r.verdict is ProofVerdict.REFUTED and r.method == "falsifier"
     cex = r.counterexample
     assert cex is not None
     assert set(cex.actions) == {1.0}  # the policy at full throttle
@@ -219,7 +219,7 @@ def test_z3_refutes_a_short_collision_on_its_own(never_brake: specmod.CageSpec) 
     r = bmc.bmc(never_brake, box, MU, config=BmcConfig(horizon_steps=12, falsify=False, use_intervals=False,
                                                       paving_budget=0, check_every=12,
                                                       z3_rlimit=200_000_000))
-    assert r.verdict is Verdict.REFUTED and r.method == "z3", r.reason
+    assert r.verdict is ProofVerdict.REFUTED and r.method == "z3", r.reason
     cex = r.counterexample
     assert cex is not None and cex.steps <= 12 and cex.source == "z3"
     assert cex.model_gaps_m[-1] <= -0.05  # asked with the margin first
@@ -243,9 +243,9 @@ def test_counterexamples_replay_and_tampered_ones_are_errors(never_brake: specmo
     assert rows[0].collided and rows[0].steps == cex.steps
     braking = Counterexample(**{**cex.__dict__, "actions": tuple(-1.0 for _ in cex.actions)})
     rep = bmc.replay(never_brake, braking)
-    assert rep.verdict is Verdict.ERROR and not rep.collided and "does not collide" in (rep.reason or "")
+    assert rep.verdict is ProofVerdict.ERROR and not rep.collided and "does not collide" in (rep.reason or "")
     fleeing = Counterexample(**{**cex.__dict__, "lead_accels_mps2": tuple(2.0 for _ in cex.actions)})
-    assert bmc.replay(never_brake, fleeing).verdict is Verdict.ERROR
+    assert bmc.replay(never_brake, fleeing).verdict is ProofVerdict.ERROR
 
 
 def test_bundled_cage_realistic_cell_collides(bundled: specmod.CageSpec) -> None:
@@ -256,7 +256,7 @@ def test_bundled_cage_realistic_cell_collides(bundled: specmod.CageSpec) -> None
     (the lead brakes at t = 2 s) is reproduced by a full-throttle replay."""
     box = InitialBox(v_host_mps=(Fraction(25), Fraction(25)), time_headway_s=(Fraction(2), Fraction(2)))
     r = bmc.bmc(bundled, box, MU)
-    assert r.verdict is Verdict.REFUTED
+    assert r.verdict is ProofVerdict.REFUTED
     cex = r.counterexample
     assert cex is not None and r.replay is not None and r.replay.collided and r.replay.certified is True
     assert (cex.gap_m, cex.v_host_mps, cex.v_lead_mps) == (50.0, 25.0, 25.0)
@@ -280,7 +280,7 @@ def test_invariant_proved_for_an_always_braking_cage(always_brake: specmod.CageS
     r = bmc.check_invariant(always_brake, _closing_candidate(), MU,
                             domain=InvariantDomain(a_host_mps2=(None, Fraction(0))),
                             lead=LeadBounds(Fraction(0), Fraction(2)))
-    assert r.verdict is Verdict.PROVED, r.reason
+    assert r.verdict is ProofVerdict.PROVED, r.reason
     assert "ever" in r.statement
 
 
@@ -290,7 +290,7 @@ def test_invariant_refuted_for_a_never_braking_cage(never_brake: specmod.CageSpe
     dom = InvariantDomain(a_host_mps2=(None, Fraction(0)))
     r = bmc.check_invariant(never_brake, _closing_candidate(), MU, domain=dom,
                             lead=LeadBounds(Fraction(0), Fraction(2)))
-    assert r.verdict is Verdict.REFUTED and r.counterexample is not None
+    assert r.verdict is ProofVerdict.REFUTED and r.counterexample is not None
     c = {k: Fraction(v) for k, v in r.counterexample.items()}
     st = (c["gap"], c["v"], c["a"], c["v_lead"])
     nxt = exact_step(never_brake, st, c["action"], c["a_lead"])
@@ -302,7 +302,7 @@ def test_vacuous_invariant_is_never_proved(always_brake: specmod.CageSpec) -> No
     cand = InvariantCandidate("impossible", "gap <= -1",
                               lambda ops, gap, v, a, vl: ops.le(gap, ops.const(Fraction(-1))))
     r = bmc.check_invariant(always_brake, cand, MU)
-    assert r.verdict is Verdict.UNKNOWN and "vacuous" in (r.reason or "")
+    assert r.verdict is ProofVerdict.UNKNOWN and "vacuous" in (r.reason or "")
 
 
 def test_stopping_candidate_is_refuted_where_a_host_at_rest_creeps(full_brake: specmod.CageSpec) -> None:
@@ -312,5 +312,5 @@ def test_stopping_candidate_is_refuted_where_a_host_at_rest_creeps(full_brake: s
     r = bmc.check_invariant(full_brake, bmc.stopping_candidate(MU, margin_m=Fraction(1, 2)), MU,
                             domain=InvariantDomain(v_host_mps=(Fraction(0), Fraction(70)),
                                                    a_host_mps2=(Fraction(-20), Fraction(4))))
-    assert r.verdict is Verdict.REFUTED and r.counterexample is not None
+    assert r.verdict is ProofVerdict.REFUTED and r.counterexample is not None
     assert Fraction(r.counterexample["v"]) == 0 and Fraction(r.counterexample["a"]) > 0

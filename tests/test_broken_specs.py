@@ -16,7 +16,7 @@ import pytest
 
 from cageverify import prover
 from cageverify import spec as specmod
-from cageverify.prover import ProofReport, Verdict
+from cageverify.prover import ProofReport, ProofVerdict
 from cageverify.prover.engine import Counterexample
 from cageverify.prover.obligations import cage_range, catalogue
 from cageverify.spec import CageSpec, Metric
@@ -156,10 +156,10 @@ def test_refuted_set_is_exact(rel: str) -> None:
     ids = [r.id for r in report.results]
     assert ids == [q.id for q in catalogue(spec)]
     verdicts = {r.id: r.verdict for r in report.results}
-    refuted = {i for i, v in verdicts.items() if v is Verdict.REFUTED}
+    refuted = {i for i, v in verdicts.items() if v is ProofVerdict.REFUTED}
     assert refuted == EXPECTED[rel]
     others = {i: v for i, v in verdicts.items() if i not in EXPECTED[rel]}
-    assert all(v is Verdict.PROVED for v in others.values()), others
+    assert all(v is ProofVerdict.PROVED for v in others.values()), others
     assert report.exit_code == (1 if EXPECTED[rel] else 0)
 
 
@@ -168,7 +168,7 @@ def test_counterexample_violates_the_property(rel: str, oid: str) -> None:
     """The counterexample of each refutation really breaks the property, by hand."""
     spec, report = proved(rel)
     r = report.result(oid)
-    assert r.verdict is Verdict.REFUTED
+    assert r.verdict is ProofVerdict.REFUTED
     assert r.counterexample is not None
     assert r.reason is None
     why = violates(spec, oid, r.counterexample)
@@ -195,9 +195,9 @@ def test_bundled_refutes_only_th_continuity() -> None:
     """The paper's cages: everything holds except the TH cage's jump at 1.6,
     from 0.2 (eq. (11) at TH = 1.6) to 0 just above it."""
     spec, report = proved("bundled")
-    refuted = {r.id for r in report.results if r.verdict is Verdict.REFUTED}
+    refuted = {r.id for r in report.results if r.verdict is ProofVerdict.REFUTED}
     assert refuted == {"TH.continuity"}
-    assert all(r.verdict is Verdict.PROVED for r in report.results if r.id != "TH.continuity")
+    assert all(r.verdict is ProofVerdict.PROVED for r in report.results if r.id != "TH.continuity")
     cex = report.result("TH.continuity").counterexample
     assert cex == {"TH.metric": F(8, 5), "left": F(1, 5), "right": F(0)}
     assert violates(spec, "TH.continuity", cex) is None
@@ -217,7 +217,7 @@ def test_catalogue_of_a_th_only_spec(tmp_path: Path) -> None:
                    "arbitration.dominance", "arbitration.minimality", "arbitration.transparency",
                    "arbitration.exclusive_pedals", "arbitration.fail_safe", "semantics.risk_monotone"]
     report = prover.prove(spec)
-    assert all(r.verdict is Verdict.PROVED for r in report.results)
+    assert all(r.verdict is ProofVerdict.PROVED for r in report.results)
 
 
 def test_only_filter() -> None:

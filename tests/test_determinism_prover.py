@@ -27,10 +27,10 @@ from cageverify.prover.engine import (
     DEFAULT_RLIMIT,
     WALL_CLOCK_GUARD,
     Budgeted,
+    ObligationResult,
+    ProofVerdict,
     Query,
     QueryBuilder,
-    Result,
-    Verdict,
     classify_unknown,
     decide,
     fresh_solver,
@@ -47,7 +47,7 @@ def _queries() -> dict[str, Query]:
     return {q.id: q for q in catalogue(BUNDLED)}
 
 
-def _key(r: Result) -> tuple[object, ...]:
+def _key(r: ObligationResult) -> tuple[object, ...]:
     """What must not change between two decisions of one query."""
     return r.verdict, r.counterexample, r.reason, r.rlimit_count, r.reproducible
 
@@ -128,7 +128,7 @@ def test_a_tiny_budget_is_unknown_naming_the_resource_limit_and_reproducible() -
     q = _queries()["semantics.risk_monotone"]
     runs = [decide(q, rlimit=100) for _ in range(2)]
     for r in runs:
-        assert r.verdict is Verdict.UNKNOWN
+        assert r.verdict is ProofVerdict.UNKNOWN
         assert r.reason is not None and "work budget" in r.reason and "rlimit 100" in r.reason
         assert r.reproducible and r.rlimit == 100
         assert r.to_json()["budget"] == {"rlimit": 100} and r.to_json()["reproducible"] is True
@@ -203,7 +203,7 @@ def test_invalid_budgets_are_rejected() -> None:
 def test_a_zero_guard_gives_wall_clock_guard_not_reproducible() -> None:
     """A guard of 0 s is checked before z3 runs, so this cannot race the machine."""
     r = decide(_queries()["TH.range"], guard_s=0)
-    assert r.verdict is Verdict.UNKNOWN and r.reason == WALL_CLOCK_GUARD
+    assert r.verdict is ProofVerdict.UNKNOWN and r.reason == WALL_CLOCK_GUARD
     assert r.reproducible is False and r.to_json()["reproducible"] is False
     report = prover.prove(BUNDLED, guard_s=0, only=lambda oid: oid.startswith("TH."))
     assert not report.reproducible
@@ -219,7 +219,7 @@ def test_guard_running_out_between_the_two_checks(monkeypatch: pytest.MonkeyPatc
     clock = iter(range(0, 10**6, 60))
     monkeypatch.setattr(engine.time, "monotonic", lambda: float(next(clock)))
     r = decide(_queries()["TH.range"], guard_s=100)
-    assert r.verdict is Verdict.UNKNOWN and r.reason == WALL_CLOCK_GUARD and not r.reproducible
+    assert r.verdict is ProofVerdict.UNKNOWN and r.reason == WALL_CLOCK_GUARD and not r.reproducible
 
 
 @pytest.mark.parametrize(("args", "reason", "reproducible"), [
@@ -250,7 +250,7 @@ def test_terms_from_any_context_are_decided_in_a_fresh_one() -> None:
     q = _tiny_query()
     ctx_before = q.premises[0].ctx
     r = decide(q)
-    assert r.verdict is Verdict.PROVED and q.premises[0].ctx is ctx_before
+    assert r.verdict is ProofVerdict.PROVED and q.premises[0].ctx is ctx_before
     assert decide(q).rlimit_count == r.rlimit_count
 
 

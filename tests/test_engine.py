@@ -13,10 +13,10 @@ import z3
 from cageverify.prover import ProofReport
 from cageverify.prover.engine import (
     Counterexample,
+    ObligationResult,
+    ProofVerdict,
     Query,
     QueryBuilder,
-    Result,
-    Verdict,
     cross_check,
     decide,
     format_value,
@@ -56,7 +56,7 @@ def test_proved() -> None:
     x = qb.real("x")
     rec = Recorder("should not be called")
     r = decide(query([x >= 0], x + 1 > 0, qb, rec))
-    assert r.verdict is Verdict.PROVED
+    assert r.verdict is ProofVerdict.PROVED
     assert r.counterexample is None and r.reason is None and rec.calls == []
     assert r.seconds >= 0
 
@@ -69,8 +69,8 @@ def test_vacuous_premises_are_unknown_not_proved() -> None:
         x = qb.real("x")
         rec = Recorder(None)
         r = decide(query([x > 1, x < 0], conclusion_of(x), qb, rec))
-        assert r.verdict is Verdict.UNKNOWN
-        assert r.verdict is not Verdict.PROVED
+        assert r.verdict is ProofVerdict.UNKNOWN
+        assert r.verdict is not ProofVerdict.PROVED
         assert r.reason is not None and r.reason.startswith("vacuous")
         assert rec.calls == []
 
@@ -80,7 +80,7 @@ def test_single_false_premise_is_vacuous() -> None:
     qb = QueryBuilder()
     qb.real("x")
     r = decide(query([z3.BoolVal(False)], z3.BoolVal(True), qb, Recorder(None)))
-    assert r.verdict is Verdict.UNKNOWN and r.reason is not None and r.reason.startswith("vacuous")
+    assert r.verdict is ProofVerdict.UNKNOWN and r.reason is not None and r.reason.startswith("vacuous")
 
 
 def test_replayed_counterexample_is_refuted() -> None:
@@ -90,7 +90,7 @@ def test_replayed_counterexample_is_refuted() -> None:
     x = qb.real("x")
     rec = Recorder(None)
     r = decide(query([x >= 0], x > 1, qb, rec))
-    assert r.verdict is Verdict.REFUTED
+    assert r.verdict is ProofVerdict.REFUTED
     assert r.counterexample is not None
     v = r.counterexample["x"]
     assert isinstance(v, Fraction) and 0 <= v <= 1
@@ -104,8 +104,8 @@ def test_counterexample_that_does_not_replay_is_error() -> None:
     x = qb.real("x")
     rec = Recorder("the runtime says the property holds here")
     r = decide(query([x >= 0], x > 1, qb, rec))
-    assert r.verdict is Verdict.ERROR
-    assert r.verdict is not Verdict.REFUTED
+    assert r.verdict is ProofVerdict.ERROR
+    assert r.verdict is not ProofVerdict.REFUTED
     assert r.reason is not None and "does not replay" in r.reason
     assert "the runtime says the property holds here" in r.reason
     assert r.counterexample is not None and len(rec.calls) == 1
@@ -117,7 +117,7 @@ def test_irrational_counterexample_that_does_not_replay_is_unknown() -> None:
     qb = QueryBuilder()
     x = qb.real("x")
     r = decide(query([x * x == 2, x > 0], x < 0, qb, Recorder("approximation misses")))
-    assert r.verdict is Verdict.UNKNOWN
+    assert r.verdict is ProofVerdict.UNKNOWN
     assert r.reason is not None and "irrational" in r.reason
     approx = r.counterexample["x"] if r.counterexample else None
     assert isinstance(approx, Fraction) and abs(approx * approx - 2) < F(1, 10**20)
@@ -132,7 +132,7 @@ def test_infinite_flags_become_none() -> None:
     q = query([inf, m == 0], z3.Not(inf), qb, rec, witnesses={"m": m, "m.inf": inf},
               infinite_flags={"m": "m.inf"})
     r = decide(q)
-    assert r.verdict is Verdict.REFUTED
+    assert r.verdict is ProofVerdict.REFUTED
     assert r.counterexample == {"m": None}
     assert rec.calls == [{"m": None}]
 
@@ -142,7 +142,7 @@ def test_boolean_witnesses() -> None:
     qb = QueryBuilder()
     b = qb.bool("fault")
     r = decide(query([b], z3.Not(b), qb, Recorder(None)))
-    assert r.verdict is Verdict.REFUTED and r.counterexample == {"fault": True}
+    assert r.verdict is ProofVerdict.REFUTED and r.counterexample == {"fault": True}
 
 
 def test_builder_refuses_duplicate_names() -> None:
@@ -161,7 +161,7 @@ def test_builder_refuses_duplicate_names() -> None:
 XQuery = Callable[[z3.ArithRef], tuple[list[z3.BoolRef], z3.BoolRef]]
 
 
-def _x_query(make: XQuery) -> tuple[Query, Result]:
+def _x_query(make: XQuery) -> tuple[Query, ObligationResult]:
     """A one-variable query from ``make(x) -> (premises, conclusion)``, decided."""
     qb = QueryBuilder()
     premises, conclusion = make(qb.real("x"))
@@ -182,12 +182,12 @@ def test_smtlib_has_two_check_sats_and_the_declarations() -> None:
 
 
 @pytest.mark.parametrize(("make", "answers", "verdict"), [
-    (lambda x: ([x >= 0], x + 1 > 0), ("sat", "unsat"), Verdict.PROVED),
-    (lambda x: ([x >= 0], x > 1), ("sat", "sat"), Verdict.REFUTED),
-    (lambda x: ([x > 1, x < 0], x > 5), ("unsat", "unsat"), Verdict.UNKNOWN),
+    (lambda x: ([x >= 0], x + 1 > 0), ("sat", "unsat"), ProofVerdict.PROVED),
+    (lambda x: ([x >= 0], x > 1), ("sat", "sat"), ProofVerdict.REFUTED),
+    (lambda x: ([x > 1, x < 0], x > 5), ("unsat", "unsat"), ProofVerdict.UNKNOWN),
 ], ids=["proved", "refuted", "vacuous"])
 def test_cvc5_re_decides_the_smtlib_text(make: XQuery, answers: tuple[str, str],
-                                         verdict: Verdict) -> None:
+                                         verdict: ProofVerdict) -> None:
     """cvc5 on the written SMT-LIB gives the answers z3's verdict implies, and
     reconcile says they agree."""
     q, r = _x_query(make)
@@ -205,31 +205,31 @@ def test_cross_check_rejects_broken_smtlib() -> None:
         cross_check("(set-logic ALL)\n(declare-fun x () Real)\n(assert (> x))\n(check-sat)\n", "bad")
 
 
-def _result(verdict: Verdict, cex: Counterexample | None = None, reason: str | None = None) -> Result:
-    return Result("test.q", "a hand-built query", verdict, cex, reason, 0.25)
+def _result(verdict: ProofVerdict, cex: Counterexample | None = None, reason: str | None = None) -> ObligationResult:
+    return ObligationResult("test.q", "a hand-built query", verdict, cex, reason, 0.25)
 
 
 @pytest.mark.parametrize(("result", "cvc5"), [
-    (_result(Verdict.PROVED), ("sat", "sat")),
-    (_result(Verdict.PROVED), ("unsat", "unsat")),
-    (_result(Verdict.REFUTED, {"x": F(0)}), ("sat", "unsat")),
-    (_result(Verdict.UNKNOWN, reason="vacuous: the premises are unsatisfiable"), ("sat", "unsat")),
+    (_result(ProofVerdict.PROVED), ("sat", "sat")),
+    (_result(ProofVerdict.PROVED), ("unsat", "unsat")),
+    (_result(ProofVerdict.REFUTED, {"x": F(0)}), ("sat", "unsat")),
+    (_result(ProofVerdict.UNKNOWN, reason="vacuous: the premises are unsatisfiable"), ("sat", "unsat")),
 ])
-def test_disagreement_is_error(result: Result, cvc5: tuple[str, str]) -> None:
+def test_disagreement_is_error(result: ObligationResult, cvc5: tuple[str, str]) -> None:
     """z3 and cvc5 disagreeing is an ERROR whatever z3 said, loudly marked."""
     r = reconcile(result, cvc5)
-    assert r.verdict is Verdict.ERROR
+    assert r.verdict is ProofVerdict.ERROR
     assert r.reason is not None and "disagree" in r.reason
     assert r.cross_check is not None and "DISAGREES" in r.cross_check
     assert (r.id, r.seconds) == (result.id, result.seconds)
 
 
 @pytest.mark.parametrize(("result", "cvc5"), [
-    (_result(Verdict.PROVED), ("sat", "unsat")),
-    (_result(Verdict.REFUTED, {"x": F(0)}), ("sat", "sat")),
-    (_result(Verdict.UNKNOWN, reason="vacuous: the premises are unsatisfiable"), ("unsat", "unsat")),
+    (_result(ProofVerdict.PROVED), ("sat", "unsat")),
+    (_result(ProofVerdict.REFUTED, {"x": F(0)}), ("sat", "sat")),
+    (_result(ProofVerdict.UNKNOWN, reason="vacuous: the premises are unsatisfiable"), ("unsat", "unsat")),
 ])
-def test_agreement_keeps_the_verdict(result: Result, cvc5: tuple[str, str]) -> None:
+def test_agreement_keeps_the_verdict(result: ObligationResult, cvc5: tuple[str, str]) -> None:
     """Agreement keeps verdict, counterexample and reason, and says so."""
     r = reconcile(result, cvc5)
     assert (r.verdict, r.counterexample, r.reason) == (result.verdict, result.counterexample,
@@ -239,10 +239,10 @@ def test_agreement_keeps_the_verdict(result: Result, cvc5: tuple[str, str]) -> N
 
 def test_unknown_or_failed_cvc5_is_not_compared() -> None:
     """cvc5 answering unknown, or failing to run, leaves the verdict alone."""
-    r = reconcile(_result(Verdict.PROVED), ("sat", "unknown"))
-    assert r.verdict is Verdict.PROVED and r.cross_check is not None and "not compared" in r.cross_check
-    r = reconcile(_result(Verdict.PROVED), "parse error")
-    assert r.verdict is Verdict.PROVED and r.cross_check == "cvc5 failed: parse error"
+    r = reconcile(_result(ProofVerdict.PROVED), ("sat", "unknown"))
+    assert r.verdict is ProofVerdict.PROVED and r.cross_check is not None and "not compared" in r.cross_check
+    r = reconcile(_result(ProofVerdict.PROVED), "parse error")
+    assert r.verdict is ProofVerdict.PROVED and r.cross_check == "cvc5 failed: parse error"
 
 
 # ---------------------------------------------------------------- values and reports
@@ -259,7 +259,7 @@ def test_format_value(value: Fraction | bool | None, text: str) -> None:
 def test_result_to_json() -> None:
     """The JSON form of a result: exact strings, the work budget and what it used,
     whether it is reproducible; seconds optional."""
-    r = Result("TH.continuity", "d", Verdict.REFUTED, {"TH.metric": F(8, 5), "left": F(1, 5)}, None,
+    r = ObligationResult("TH.continuity", "d", ProofVerdict.REFUTED, {"TH.metric": F(8, 5), "left": F(1, 5)}, None,
                0.123456, "cvc5: sat, sat (agrees)", rlimit=1000, rlimit_count=656)
     j = r.to_json()
     assert j == {"id": "TH.continuity", "description": "d", "verdict": "refuted",
@@ -270,16 +270,16 @@ def test_result_to_json() -> None:
 
 
 @pytest.mark.parametrize(("verdicts", "code"), [
-    ([Verdict.PROVED, Verdict.PROVED], 0),
-    ([Verdict.PROVED, Verdict.REFUTED], 1),
-    ([Verdict.PROVED, Verdict.UNKNOWN], 3),
-    ([Verdict.PROVED, Verdict.ERROR], 3),
-    ([Verdict.REFUTED, Verdict.UNKNOWN], 1),
-    ([Verdict.REFUTED, Verdict.ERROR], 3),
+    ([ProofVerdict.PROVED, ProofVerdict.PROVED], 0),
+    ([ProofVerdict.PROVED, ProofVerdict.REFUTED], 1),
+    ([ProofVerdict.PROVED, ProofVerdict.UNKNOWN], 3),
+    ([ProofVerdict.PROVED, ProofVerdict.ERROR], 3),
+    ([ProofVerdict.REFUTED, ProofVerdict.UNKNOWN], 1),
+    ([ProofVerdict.REFUTED, ProofVerdict.ERROR], 3),
 ])
-def test_report_exit_codes(verdicts: list[Verdict], code: int) -> None:
+def test_report_exit_codes(verdicts: list[ProofVerdict], code: int) -> None:
     """0 all proved, 1 a refutation, 3 inconclusive; an internal error always wins."""
-    results = tuple(Result(f"q{i}", "", v, None, None, 0.0) for i, v in enumerate(verdicts))
+    results = tuple(ObligationResult(f"q{i}", "", v, None, None, 0.0) for i, v in enumerate(verdicts))
     report = ProofReport("s", "0" * 64, "s.toml", results)
     assert report.exit_code == code
     assert sum(report.counts().values()) == len(verdicts)

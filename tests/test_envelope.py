@@ -25,7 +25,7 @@ from cageverify.analysis.envelope import (
     run_envelope,
 )
 from cageverify.errors import InputError
-from cageverify.prover.engine import Verdict
+from cageverify.prover.engine import ProofVerdict
 from cageverify.sim.dynamics import VehicleParams
 from cageverify.sim.policies import ReplayPolicy
 from cageverify.sim.rollout import rollout
@@ -94,10 +94,10 @@ def test_refuted_cells_carry_counterexamples_that_replay(never_brake: specmod.Ca
     calls: list[tuple[int, int]] = []
     res = run_envelope(never_brake, grid=refuting_grid(), config=CFG, out_dir=tmp_path / "out",
                        cache_dir=tmp_path / "cache", progress=lambda d, t: calls.append((d, t)))
-    assert res.counts()[Verdict.REFUTED] == 4 and not res.cached
+    assert res.counts()[ProofVerdict.REFUTED] == 4 and not res.cached
     assert calls[-1] == (4, 4) and [d for d, _ in calls] == sorted(d for d, _ in calls)
     for cell in res.cells:
-        assert cell.verdict is Verdict.REFUTED and cell.files is not None
+        assert cell.verdict is ProofVerdict.REFUTED and cell.files is not None
         box = refuting_grid().box({"v_host_mps": cell.v_host_mps, "time_headway_s": cell.time_headway_s,
                                    "closing_mps": cell.closing_mps})
         cex = cell.counterexample
@@ -117,7 +117,7 @@ def test_refuted_cells_carry_counterexamples_that_replay(never_brake: specmod.Ca
 def test_proved_cell_is_the_whole_box(full_brake: specmod.CageSpec, tmp_path) -> None:
     res = run_envelope(full_brake, grid=proving_grid(), config=CFG, cache_dir=tmp_path / "cache")
     (cell,) = res.cells
-    assert cell.verdict is Verdict.PROVED and cell.proved_steps == 40 and cell.counterexample is None
+    assert cell.verdict is ProofVerdict.PROVED and cell.proved_steps == 40 and cell.counterexample is None
 
 
 def test_rerun_is_served_from_the_cache(never_brake: specmod.CageSpec, tmp_path) -> None:
@@ -149,7 +149,7 @@ def test_interrupted_run_resumes(never_brake: specmod.CageSpec, tmp_path) -> Non
     res = run_envelope(never_brake, grid=refuting_grid(), config=CFG, cache_dir=tmp_path / "cache",
                        progress=lambda d, t: calls.append(d))
     assert calls[0] == 2 and calls[-1] == 4  # two cells came from the partial file
-    assert len(res.cells) == 4 and res.counts()[Verdict.REFUTED] == 4
+    assert len(res.cells) == 4 and res.counts()[ProofVerdict.REFUTED] == 4
 
 
 def test_two_jobs_agree_with_one(never_brake: specmod.CageSpec, full_brake: specmod.CageSpec, tmp_path) -> None:

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from cageverify.campaign import ncap
-from cageverify.campaign.ncap import EndOfTest, Grid, Kind, NcapCase, NcapError, NcapResult
+from cageverify.campaign.ncap import CaseKind, EndOfTest, Grid, NcapCase, NcapError, NcapResult
 from cageverify.errors import InputError
 from cageverify.sim import scenario as scenmod
 from cageverify.sim.dynamics import VehicleParams
@@ -52,7 +52,7 @@ def cruise_policy(obs: np.ndarray) -> np.ndarray:
 
 def test_ccrb_cases_are_the_published_four() -> None:
     # 8.2.2.3: VUT and GVT at 50 km/h, headway 12 or 40 m, GVT at -2 or -6 m/s^2
-    ccrb = [c for c in ncap.cases() if c.kind is Kind.CCRB]
+    ccrb = [c for c in ncap.cases() if c.kind is CaseKind.CCRB]
     assert sorted((c.gap_m, c.target_decel_mps2) for c in ccrb) == [
         (12.0, -6.0), (12.0, -2.0), (40.0, -6.0), (40.0, -2.0)]
     for c in ccrb:
@@ -68,8 +68,8 @@ def test_ccrb_cases_are_the_published_four() -> None:
 
 def test_ccrs_and_ccrm_speeds_are_the_published_grids() -> None:
     cases = ncap.cases()
-    ccrs = [c for c in cases if c.kind is Kind.CCRS]
-    ccrm = [c for c in cases if c.kind is Kind.CCRM]
+    ccrs = [c for c in cases if c.kind is CaseKind.CCRS]
+    ccrm = [c for c in cases if c.kind is CaseKind.CCRM]
     # 8.2.2.1: 5 km/h steps, 10-50 km/h AEB and 55-80 km/h FCW (AEB and FCW combined), 10-80 AEB only
     assert [c.v_vut_kmh for c in ccrs] == [10, 15, 20, 25, 30, 35, 40, 45, 50, 55, 60, 65, 70, 75, 80]
     assert all(c.v_target_kmh == 0 for c in ccrs)
@@ -99,7 +99,7 @@ def test_initial_states_by_hand() -> None:
     assert s.gap_m == pytest.approx(11.1111, abs=1e-4)
     # every CCRs/CCRm case starts at TTC = gap / closing speed = 4 s
     for c in cases.values():
-        if c.kind is not Kind.CCRB:
+        if c.kind is not CaseKind.CCRB:
             s = ncap.to_scenario(c)
             assert s.gap_m / (s.v_host_mps - s.v_lead_mps) == pytest.approx(4.0, rel=1e-12)
 
@@ -166,7 +166,7 @@ def test_run_refuses_empty_and_duplicate_cases() -> None:
 
 
 def test_never_braking_host_hits_at_its_test_speed() -> None:
-    ccrs = [c for c in ncap.cases() if c.kind is Kind.CCRS]
+    ccrs = [c for c in ncap.cases() if c.kind is CaseKind.CCRS]
     for r in ncap.run(cruise_policy, cage_enabled=False, cases=ccrs):
         v = r.case.v_vut_mps
         assert r.impact and r.end is EndOfTest.CONTACT, r.case.name

@@ -19,7 +19,7 @@ import pytest
 from cageverify import spec as specmod
 from cageverify.analysis import bmc, paving
 from cageverify.analysis.bmc import STATE, BmcConfig, InitialBox, LeadBounds, TransitionSystem
-from cageverify.prover.engine import Verdict
+from cageverify.prover.engine import ProofVerdict
 from cageverify.sim.dynamics import VehicleParams
 from tests.test_bmc import exact_step
 
@@ -128,7 +128,7 @@ def test_full_braking_cage_proved_to_the_horizon_where_both_have_stopped(full_br
     n = bmc.stopping_horizon_steps(Fraction(25), MU, LeadBounds())
     assert n == 107
     r = bmc.bmc(full_brake, FULL_BOX, MU, config=BmcConfig(horizon_steps=n, use_z3=False))
-    assert r.verdict is Verdict.PROVED, r.reason
+    assert r.verdict is ProofVerdict.PROVED, r.reason
     assert r.method == "paving" and r.proved_steps == n
     assert r.stats["paving"]["proved_steps"] == n
 
@@ -142,7 +142,7 @@ def test_ten_seconds_at_25_hz_proved_within_the_default_budget(full_brake: specm
     box = InitialBox.point(gap_m=Fraction(60), v_host_mps=Fraction(30), v_lead_mps=Fraction(30))
     r = bmc.bmc(full_brake, box, MU, lead=LeadBounds(Fraction(-3), Fraction(2)),
                 config=BmcConfig(horizon_steps=250))
-    assert r.verdict is Verdict.PROVED, r.reason
+    assert r.verdict is ProofVerdict.PROVED, r.reason
     assert r.method == "paving" and r.proved_steps == 250
 
 
@@ -173,7 +173,7 @@ def test_search_falsifier_is_seeded_and_replays(bundled: specmod.CageSpec) -> No
     assert a is not None and a == b
     assert box.contains(Fraction(a.gap_m), Fraction(a.v_host_mps), Fraction(a.v_lead_mps), Fraction(a.a_host_mps2))
     rep = bmc.replay(bundled, a)
-    assert rep.verdict is Verdict.REFUTED and rep.collided
+    assert rep.verdict is ProofVerdict.REFUTED and rep.collided
 
 
 def test_bundled_cages_let_a_host_at_rest_creep_into_a_stopped_lead(bundled: specmod.CageSpec) -> None:
@@ -184,7 +184,7 @@ def test_bundled_cages_let_a_host_at_rest_creep_into_a_stopped_lead(bundled: spe
     box = InitialBox(v_host_mps=(Fraction(0), Fraction(0)), gap_m=(Fraction(2), Fraction(3)),
                      closing_mps=(Fraction(0), Fraction(0)))
     r = bmc.bmc(bundled, box, MU, config=BmcConfig(horizon_steps=750))
-    assert r.verdict is Verdict.REFUTED and r.counterexample is not None
+    assert r.verdict is ProofVerdict.REFUTED and r.counterexample is not None
     assert r.replay is not None and r.replay.collided
     assert 200 < r.counterexample.steps < 750
     assert all(x == 1.0 for x in r.counterexample.actions)

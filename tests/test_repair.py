@@ -20,7 +20,7 @@ from cageverify.analysis.repair import RepairError, RssRequirement, repair, toml
 from cageverify.analysis.rss import RssParams, SpeedDomain, cage_vs_rss_sweep, required_time_headway
 from cageverify.errors import InputError
 from cageverify.prover import prove
-from cageverify.prover.engine import DEFAULT_RLIMIT, Verdict
+from cageverify.prover.engine import DEFAULT_RLIMIT, ProofVerdict
 from cageverify.spec import Cage, CageSpec, Segment
 from tests.conftest import BROKEN_DIR, ref_brake, ref_right_limit
 
@@ -51,7 +51,7 @@ def _assert_continuous_monotone(cage: Cage) -> None:
 
 
 def _all_proved(s: CageSpec) -> bool:
-    return all(r.verdict is Verdict.PROVED for r in prove(s).results)
+    return all(r.verdict is ProofVerdict.PROVED for r in prove(s).results)
 
 
 # ------------------------------------------------------------ the paper's cages
@@ -150,10 +150,10 @@ def test_rss_repair_brakes_below_the_rss_headway_and_is_proved(bundled: CageSpec
     _assert_continuous_monotone(new)
     assert res.proved_in_full
     # proved by z3, at every friction, over the requirement's domain ...
-    assert [c.verdict for c in res.rss_checks] == [Verdict.PROVED] * len(req.frictions)
+    assert [c.verdict for c in res.rss_checks] == [ProofVerdict.PROVED] * len(req.frictions)
     # ... where the paper's cage is refuted
     before = cage_vs_rss_sweep(bundled, req.frictions, req.params, req.domain)
-    assert all(c.verdict is Verdict.REFUTED for c in before.checks)
+    assert all(c.verdict is ProofVerdict.REFUTED for c in before.checks)
     assert "proved in full" in rp.render(res)
 
 
@@ -193,7 +193,7 @@ def test_a_ttc_cage_braking_on_an_opening_gap_cannot_be_fixed_by_braking_more() 
     broken = specmod.load(BROKEN_DIR / "ttc_brakes_when_opening.toml")
     res = repair(broken)
     assert not res.proved_in_full and res.proof is not None
-    bad = [r.id for r in res.proof.results if r.verdict is not Verdict.PROVED]
+    bad = [r.id for r in res.proof.results if r.verdict is not ProofVerdict.PROVED]
     assert bad == ["semantics.ttc_opening_gap"]
     assert "semantics.ttc_opening_gap: refuted" in rp.render(res)
 

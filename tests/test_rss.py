@@ -28,7 +28,7 @@ from cageverify.analysis.rss import (
     rss_distance_float,
 )
 from cageverify.errors import InputError
-from cageverify.prover.engine import Verdict
+from cageverify.prover.engine import ProofVerdict
 from tests.conftest import cage_toml, ref_cage_brakes, spec_toml
 
 F = Fraction
@@ -205,7 +205,7 @@ def test_paper_cage_is_refuted_at_every_friction(bundled: specmod.CageSpec) -> N
     sweep = cage_vs_rss_sweep(bundled)
     assert [c.friction for c in sweep.checks] == list(rss.PAPER_FRICTIONS)
     for c in sweep.checks:
-        assert c.verdict is Verdict.REFUTED, c.result
+        assert c.verdict is ProofVerdict.REFUTED, c.result
         assert c.counterexample is not None
         _replay_by_hand(bundled, c.counterexample, c.accelerations)
     assert sweep.exit_code == 1
@@ -217,7 +217,7 @@ def test_paper_cage_is_refuted_for_moving_hosts_too(bundled: specmod.CageSpec) -
     dom = SpeedDomain(v_host_min_mps=F(1))
     for mu in (F(2, 5), F(1)):
         c = cage_vs_rss(bundled, mu, domain=dom)
-        assert c.verdict is Verdict.REFUTED
+        assert c.verdict is ProofVerdict.REFUTED
         assert c.counterexample is not None
         cex = c.counterexample
         assert isinstance(cex["v_host_mps"], Fraction) and cex["v_host_mps"] >= 1
@@ -239,10 +239,10 @@ def test_proved_exactly_at_the_derived_headway_and_refuted_just_below() -> None:
         th = required_time_headway(p.at(mu), dom)
         assert th is not None
         proved = cage_vs_rss(_ramp_th_spec(th), mu, p, dom)
-        assert proved.verdict is Verdict.PROVED, proved.result
+        assert proved.verdict is ProofVerdict.PROVED, proved.result
         below = _ramp_th_spec(th - F(1, 100))
         refuted = cage_vs_rss(below, mu, p, dom)
-        assert refuted.verdict is Verdict.REFUTED
+        assert refuted.verdict is ProofVerdict.REFUTED
         assert refuted.counterexample is not None
         g, v, w = (refuted.counterexample[k] for k in ("gap_m", "v_host_mps", "v_lead_mps"))
         assert isinstance(g, Fraction) and isinstance(v, Fraction) and isinstance(w, Fraction)
@@ -257,7 +257,7 @@ def test_a_cage_that_always_brakes_is_vacuous_not_proved() -> None:
     # claim would be proved of nothing: the engine's vacuity check says UNKNOWN
     always = specmod.loads(spec_toml([cage_toml(above="1", segments=["{ upto = 1, slope = 0, intercept = 1 }"])]))
     c = cage_vs_rss(always, F(1))
-    assert c.verdict is Verdict.UNKNOWN
+    assert c.verdict is ProofVerdict.UNKNOWN
     assert c.result.reason is not None and "vacuous" in c.result.reason
 
 
@@ -277,4 +277,4 @@ def test_rss_budget_is_work_and_in_the_json(bundled: specmod.CageSpec) -> None:
     check = out["checks"][0]
     assert check["verdict"] == "unknown" and "work budget" in check["reason"] and check["reproducible"]
     full = cage_vs_rss_sweep(bundled, frictions=[F(1, 2)]).checks[0].result
-    assert full.verdict is Verdict.REFUTED and full.reproducible and full.rlimit_count
+    assert full.verdict is ProofVerdict.REFUTED and full.reproducible and full.rlimit_count

@@ -24,7 +24,7 @@ import numpy as np
 import pytest
 
 from cageverify.ops import ExactOps, NumpyOps
-from cageverify.sim.dynamics import State, VehicleParams, collided, step
+from cageverify.sim.dynamics import VehicleParams, VehicleState, collided, step
 
 F = Fraction
 EXACT = ExactOps()
@@ -35,9 +35,9 @@ ROLL = F("0.11772")  # [m/s^2] 0.012 * 9.81
 
 
 def run(gap: str | int, v: str | int, a: str | int, v_lead: str | int, throttle: str | int, brake: str | int,
-        a_lead: str | int, mu: str | int, params: VehicleParams = P) -> State[Fraction]:
+        a_lead: str | int, mu: str | int, params: VehicleParams = P) -> VehicleState[Fraction]:
     """One exact step from decimal text (so that 0.04 is 1/25, not a binary float)."""
-    return step(EXACT, State(F(gap), F(v), F(a), F(v_lead)), F(throttle), F(brake), F(a_lead), F(mu), params)
+    return step(EXACT, VehicleState(F(gap), F(v), F(a), F(v_lead)), F(throttle), F(brake), F(a_lead), F(mu), params)
 
 
 # ---------------------------------------------------------------- constants
@@ -172,7 +172,7 @@ def test_stopped_car_stays_stopped(a0: str, brake: str) -> None:
     With a = -3 and full brake at mu = 1: a_lag = -3 + 0.2 * (-9.81 + 3) = -4.362, clamped to 0.
     The gap then changes only with the lead: gap' = 7 + 0.02 * (2 * 3) = 7.12 for a lead at 3 m/s.
     """
-    s = State(F(7), F(0), F(a0), F(3))
+    s = VehicleState(F(7), F(0), F(a0), F(3))
     for k in range(200):
         s = step(EXACT, s, F(0), F(brake), F(0), F(1), P)
         assert s.v_host_mps == 0
@@ -187,7 +187,7 @@ def test_speed_never_negative_numpy_random() -> None:
     rng = np.random.default_rng(20240611)
     n = 20_000
     ops = NumpyOps()
-    s = State(rng.uniform(0, 80, n), rng.uniform(0, 2, n) * (rng.random(n) < 0.7), rng.uniform(-12, 4, n),
+    s = VehicleState(rng.uniform(0, 80, n), rng.uniform(0, 2, n) * (rng.random(n) < 0.7), rng.uniform(-12, 4, n),
               rng.uniform(0, 2, n))
     nxt = step(ops, s, rng.uniform(0, 1, n) * (rng.random(n) < 0.3), rng.uniform(0, 1, n),
                rng.uniform(-12, 2, n), rng.uniform(0.05, 1.2, n), P)
@@ -229,9 +229,9 @@ def test_lead_stops_at_zero() -> None:
 
 def test_collided_is_gap_not_positive() -> None:
     """collided(): gap <= 0 is contact; a positive gap is not."""
-    assert collided(EXACT, State(F(0), F(1), F(0), F(0)))
-    assert collided(EXACT, State(F(-1, 10**9), F(1), F(0), F(0)))
-    assert not collided(EXACT, State(F(1, 10**9), F(1), F(0), F(0)))
+    assert collided(EXACT, VehicleState(F(0), F(1), F(0), F(0)))
+    assert collided(EXACT, VehicleState(F(-1, 10**9), F(1), F(0), F(0)))
+    assert not collided(EXACT, VehicleState(F(1, 10**9), F(1), F(0), F(0)))
 
 
 def test_emergency_stop_distance_bounds() -> None:
@@ -246,7 +246,7 @@ def test_emergency_stop_distance_bounds() -> None:
       d <= 20^2 / (2 * 4.905) + 4 = 40.77 + 4 = 44.77 m.
     """
     ops = NumpyOps()
-    s = State(np.array([200.0]), np.array([20.0]), np.array([0.0]), np.array([0.0]))
+    s = VehicleState(np.array([200.0]), np.array([20.0]), np.array([0.0]), np.array([0.0]))
     travelled = 0.0
     for _ in range(400):
         nxt = step(ops, s, np.zeros(1), np.ones(1), np.zeros(1), np.full(1, 0.5), P)
@@ -277,11 +277,11 @@ def test_numpy_agrees_with_exact_on_random_states() -> None:
     brake = np.where(throttle == 0, rng.uniform(0, 1, n), 0.0)
     a_lead = rng.uniform(-12, 3, n)
     mu = rng.uniform(0.1, 1.2, n)
-    got = step(NumpyOps(), State(gap, v, a, v_lead), throttle, brake, a_lead, mu, P)
+    got = step(NumpyOps(), VehicleState(gap, v, a, v_lead), throttle, brake, a_lead, mu, P)
     for i in range(n):
-        want = step(EXACT, State(F(gap[i]), F(v[i]), F(a[i]), F(v_lead[i])), F(throttle[i]), F(brake[i]),
+        want = step(EXACT, VehicleState(F(gap[i]), F(v[i]), F(a[i]), F(v_lead[i])), F(throttle[i]), F(brake[i]),
                     F(a_lead[i]), F(mu[i]), P)
-        for name, g, w in zip(State._fields, (x[i] for x in got), want, strict=True):
+        for name, g, w in zip(VehicleState._fields, (x[i] for x in got), want, strict=True):
             assert abs(float(g) - float(w)) <= 1e-9 * max(1.0, abs(float(w))), (name, i, g, w)
 
 

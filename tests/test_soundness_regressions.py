@@ -24,7 +24,7 @@ from cageverify.analysis import bmc, certify, envelope, paving
 from cageverify.analysis.bmc import BmcConfig, InitialBox, LeadBounds
 from cageverify.analysis.bmc.counterexample import certify_by_intervals
 from cageverify.ops import ExactOps
-from cageverify.prover.engine import Verdict
+from cageverify.prover.engine import ProofVerdict
 from cageverify.sim.dynamics import VehicleParams
 from cageverify.sim.lead import LeadParams
 from cageverify.sim.loop import RewardParams, closed_loop
@@ -47,8 +47,8 @@ def test_stale_constants_of_a_freed_graph_never_prove_a_collision(never_brake: s
             g = bmc.trace_step(never_brake, Fraction(1, 10), VehicleParams(mass_kg=Fraction(1500 + 100 * attempt + i)))
             bmc.interval_step(g, [bmc.Interval.of(Fraction(x)) for x in (50, 25, 0, 25, 1, -6)])
         r = bmc.bmc(never_brake, TARGET, MU, config=intervals_only)
-        assert r.verdict is not Verdict.PROVED, f"attempt {attempt}: {r.statement}"
-    assert bmc.bmc(never_brake, TARGET, MU, config=BmcConfig(horizon_steps=100)).verdict is Verdict.REFUTED
+        assert r.verdict is not ProofVerdict.PROVED, f"attempt {attempt}: {r.statement}"
+    assert bmc.bmc(never_brake, TARGET, MU, config=BmcConfig(horizon_steps=100)).verdict is ProofVerdict.REFUTED
 
 
 def test_graph_tables_live_on_the_graph() -> None:
@@ -67,14 +67,14 @@ def test_a_spec_built_in_code_gets_its_own_step(always_brake: specmod.CageSpec,
     hash and name; it was reported proved from always_brake's cached step. Its verdict
     must be never_brake's (refuted), cached state or not."""
     cfg = BmcConfig(horizon_steps=100)
-    assert bmc.bmc(always_brake, TARGET, MU, config=cfg).verdict is not Verdict.REFUTED
+    assert bmc.bmc(always_brake, TARGET, MU, config=cfg).verdict is not ProofVerdict.REFUTED
     mixed = dataclasses.replace(always_brake, cages=never_brake.cages)
     assert mixed.sha256 == always_brake.sha256 and mixed.name == always_brake.name
     assert mixed.content_digest == never_brake.content_digest != always_brake.content_digest
     got = bmc.bmc(mixed, TARGET, MU, config=cfg)
     bmc.clear_caches()
     fresh = bmc.bmc(mixed, TARGET, MU, config=cfg)
-    assert got.verdict is fresh.verdict is Verdict.REFUTED
+    assert got.verdict is fresh.verdict is ProofVerdict.REFUTED
     assert got.counterexample == fresh.counterexample
     lead = LeadBounds()
     assert bmc.query_seed(mixed, TARGET, MU, lead) == bmc.query_seed(never_brake, TARGET, MU, lead)
@@ -114,7 +114,7 @@ def test_the_standstill_creep_is_certified_in_the_exact_model(bundled: specmod.C
     assert certify_by_intervals(g, cex) is None  # why the exact forms are needed
     assert bmc.certify_collision(bundled, cex) is True
     rep = bmc.replay(bundled, cex)
-    assert rep.verdict is Verdict.REFUTED and rep.certified is True
+    assert rep.verdict is ProofVerdict.REFUTED and rep.certified is True
 
 
 class _ExactPresentation(ExactOps):
@@ -159,7 +159,7 @@ def test_a_refutation_names_the_model_it_is_about(never_brake: specmod.CageSpec)
     """A certified refutation says so; one certified only in float64 is labelled, never
     shown as a plain ``refuted``."""
     r = bmc.bmc(never_brake, TARGET, MU, config=BmcConfig(horizon_steps=100))
-    assert r.verdict is Verdict.REFUTED and r.refutation_model == "exact" and r.label == "refuted"
+    assert r.verdict is ProofVerdict.REFUTED and r.refutation_model == "exact" and r.label == "refuted"
     float_only = dataclasses.replace(r, replay=dataclasses.replace(r.replay, certified=None))
     assert float_only.refutation_model == "float64" and float_only.label == "refuted (float64 only)"
     assert "float64 simulator only" in float_only.statement
@@ -200,7 +200,7 @@ def test_no_verdict_depends_on_the_clock(monkeypatch: pytest.MonkeyPatch, full_b
                (bundled, grid.box(cell), LeadBounds(-cell["lead_decel_mps2"], grid.lead_a_max_mps2), small)]
     quiet = [bmc.bmc(s, b, mu, lead=lb, config=c) for (s, b, lb, c), mu in zip(queries, [MU, MU, cell["friction"]],
                                                                               strict=True)]
-    assert [r.verdict for r in quiet] == [Verdict.PROVED, Verdict.REFUTED, Verdict.UNKNOWN]
+    assert [r.verdict for r in quiet] == [ProofVerdict.PROVED, ProofVerdict.REFUTED, ProofVerdict.UNKNOWN]
     clock = _SlowClock()
     monkeypatch.setattr(time, "perf_counter", clock)  # bmc, paving and z3work all read it
     bmc.clear_caches()
@@ -219,5 +219,5 @@ def test_the_wall_clock_guard_is_flagged_not_reproducible(monkeypatch: pytest.Mo
     monkeypatch.setattr(time, "perf_counter", clock)
     r = bmc.bmc(full_brake, InitialBox.point(gap_m=60, v_host_mps=30, v_lead_mps=30), MU,
                 lead=LeadBounds(Fraction(-3)), config=BmcConfig(horizon_steps=250, use_z3=False, guard_s=1.0))
-    assert r.verdict is Verdict.UNKNOWN and "wall-clock guard" in (r.reason or "")
+    assert r.verdict is ProofVerdict.UNKNOWN and "wall-clock guard" in (r.reason or "")
     assert r.reproducible is False and r.to_json()["reproducible"] is False

@@ -30,7 +30,7 @@ from cageverify.analysis.interval import (
     round_up,
 )
 from cageverify.analysis.query import STATE
-from cageverify.analysis.step_graph import Node, StepGraph, dependents_of
+from cageverify.analysis.step_graph import StepGraph, StepNode, dependents_of
 from cageverify.errors import InternalError
 
 
@@ -103,7 +103,7 @@ class AffineForm:
 _SCALES: dict[Fraction, tuple[float, float]] = {}
 
 
-def _interval_apply(n: Node, v: Sequence[Any]) -> Any:
+def _interval_apply(n: StepNode, v: Sequence[Any]) -> Any:
     """One node by plain interval arithmetic (booleans: True/False/None)."""
     op = n.op
     if op == "const":

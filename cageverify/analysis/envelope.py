@@ -61,13 +61,13 @@ from cageverify.io import (
     package_digest,
     read_text,
 )
-from cageverify.prover.engine import Verdict
+from cageverify.prover.engine import ProofVerdict
 from cageverify.sim.dynamics import VehicleParams
 from cageverify.spec import CageSpec
 
 log = logging.getLogger(__name__)
 
-VERDICTS = (Verdict.PROVED, Verdict.REFUTED, Verdict.UNKNOWN, Verdict.ERROR)
+VERDICTS = (ProofVerdict.PROVED, ProofVerdict.REFUTED, ProofVerdict.UNKNOWN, ProofVerdict.ERROR)
 
 
 def _fracs(xs: Sequence[object], what: str) -> tuple[Fraction, ...]:
@@ -173,7 +173,7 @@ class EnvelopeCell:
     closing_mps: Fraction
     friction: Fraction
     lead_decel_mps2: Fraction
-    verdict: Verdict
+    verdict: ProofVerdict
     method: str
     proved_steps: int
     horizon_steps: int
@@ -202,7 +202,7 @@ class EnvelopeCell:
         return EnvelopeCell(
             index=int(d["index"]), v_host_mps=Fraction(d["v_host_mps"]), time_headway_s=Fraction(d["time_headway_s"]),
             closing_mps=Fraction(d["closing_mps"]), friction=Fraction(d["friction"]),
-            lead_decel_mps2=Fraction(d["lead_decel_mps2"]), verdict=Verdict(d["verdict"]), method=str(d["method"]),
+            lead_decel_mps2=Fraction(d["lead_decel_mps2"]), verdict=ProofVerdict(d["verdict"]), method=str(d["method"]),
             proved_steps=int(d["proved_steps"]), horizon_steps=int(d["horizon_steps"]), seconds=float(d["seconds"]),
             reason=d["reason"], certified=d.get("certified"), files=d.get("files"),
             reproducible=bool(d.get("reproducible", True)),
@@ -224,7 +224,7 @@ class EnvelopeResult:
     out_dir: str | None = None
     files: Mapping[str, str] = field(default_factory=dict)
 
-    def counts(self) -> dict[Verdict, int]:
+    def counts(self) -> dict[ProofVerdict, int]:
         c = Counter(cell.verdict for cell in self.cells)
         return {v: c.get(v, 0) for v in VERDICTS}
 
@@ -483,16 +483,16 @@ def render_summary(result: EnvelopeResult) -> str:
         for d in g.lead_decel_mps2:
             cs = [c for c in result.cells if c.friction == mu and c.lead_decel_mps2 == d]
             cnt = Counter(c.verdict for c in cs)
-            steps = [c.collision_step for c in cs if c.verdict is Verdict.REFUTED and c.collision_step]
+            steps = [c.collision_step for c in cs if c.verdict is ProofVerdict.REFUTED and c.collision_step]
             first = f"{min(steps) * dt:.2f}" if steps else "-"
-            lines.append(f" {_fmt(mu):>5} {_fmt(d):>6} {cnt[Verdict.PROVED]:>7} {cnt[Verdict.REFUTED]:>8} "
-                         f"{cnt[Verdict.UNKNOWN]:>8} {cnt[Verdict.ERROR]:>6}   {first}")
+            lines.append(f" {_fmt(mu):>5} {_fmt(d):>6} {cnt[ProofVerdict.PROVED]:>7} {cnt[ProofVerdict.REFUTED]:>8} "
+                         f"{cnt[ProofVerdict.UNKNOWN]:>8} {cnt[ProofVerdict.ERROR]:>6}   {first}")
     tot = result.counts()
-    unk = [c.proved_steps for c in result.cells if c.verdict is Verdict.UNKNOWN]
-    lines.append(f" {'total':>12} {tot[Verdict.PROVED]:>7} {tot[Verdict.REFUTED]:>8} {tot[Verdict.UNKNOWN]:>8} "
-                 f"{tot[Verdict.ERROR]:>6}")
+    unk = [c.proved_steps for c in result.cells if c.verdict is ProofVerdict.UNKNOWN]
+    lines.append(f" {'total':>12} {tot[ProofVerdict.PROVED]:>7} {tot[ProofVerdict.REFUTED]:>8} {tot[ProofVerdict.UNKNOWN]:>8} "
+                 f"{tot[ProofVerdict.ERROR]:>6}")
     lines.append("")
-    refuted = [c for c in result.cells if c.verdict is Verdict.REFUTED]
+    refuted = [c for c in result.cells if c.verdict is ProofVerdict.REFUTED]
     if refuted:
         exact = sum(1 for c in refuted if c.certified is True)
         lines.append(f"refuted cells: {exact} of {len(refuted)} certified in the exact real-arithmetic model"
@@ -509,7 +509,7 @@ def render_summary(result: EnvelopeResult) -> str:
     return "\n".join(lines) + "\n"
 
 
-_COLORS = {Verdict.PROVED: "#2e7d32", Verdict.REFUTED: "#c62828", Verdict.UNKNOWN: "#9e9e9e", Verdict.ERROR: "#000000"}
+_COLORS = {ProofVerdict.PROVED: "#2e7d32", ProofVerdict.REFUTED: "#c62828", ProofVerdict.UNKNOWN: "#9e9e9e", ProofVerdict.ERROR: "#000000"}
 
 
 def plot_envelope(result: EnvelopeResult, path: str | Path) -> Path:
@@ -543,9 +543,9 @@ def plot_envelope(result: EnvelopeResult, path: str | Path) -> Path:
             for yi, th in enumerate(g.time_headway_s):
                 for xi, v in enumerate(g.v_host_mps):
                     cell = index[(mu, d, cl, th, v)]
-                    if cell.verdict is Verdict.REFUTED and cell.collision_step:
+                    if cell.verdict is ProofVerdict.REFUTED and cell.collision_step:
                         txt = f"{cell.collision_step * dt:.1f}"
-                    elif cell.verdict is Verdict.UNKNOWN:
+                    elif cell.verdict is ProofVerdict.UNKNOWN:
                         txt = f">={cell.proved_steps * dt:.1f}"
                     else:
                         txt = ""

@@ -117,7 +117,7 @@ from cageverify.analysis.rss import (
 from cageverify.errors import CageverifyError, InputError, InternalError
 from cageverify.io import atomic_write_text
 from cageverify.prover import ProofReport, prove
-from cageverify.prover.engine import DEFAULT_GUARD_S, DEFAULT_RLIMIT, Verdict, format_value
+from cageverify.prover.engine import DEFAULT_GUARD_S, DEFAULT_RLIMIT, ProofVerdict, format_value
 from cageverify.spec import Cage, CageSpec, Metric, Segment
 
 log = logging.getLogger(__name__)
@@ -247,7 +247,7 @@ class RepairResult:
 
     @property
     def proved_in_full(self) -> bool:
-        return self.proof is not None and all(r.verdict is Verdict.PROVED for r in self.proof.results)
+        return self.proof is not None and all(r.verdict is ProofVerdict.PROVED for r in self.proof.results)
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -637,7 +637,7 @@ def render(result: RepairResult) -> str:
                      f"{cnt['unknown']} unknown, {cnt['error']} errors"
                      + (" -- proved in full" if result.proved_in_full else ""))
         for res in result.proof.results:
-            if res.verdict is not Verdict.PROVED:
+            if res.verdict is not ProofVerdict.PROVED:
                 lines.append(f"  {res.id}: {res.verdict.value} {res.reason or ''}".rstrip())
     for chk in result.rss_checks:
         lines.append(f"cage vs RSS at mu = {format_value(chk.friction)}: {chk.verdict.value}"

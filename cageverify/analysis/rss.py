@@ -81,10 +81,10 @@ from cageverify.prover.engine import (
     DEFAULT_GUARD_S,
     DEFAULT_RLIMIT,
     Counterexample,
+    ObligationResult,
+    ProofVerdict,
     Query,
     QueryBuilder,
-    Result,
-    Verdict,
     decide,
     format_value,
 )
@@ -374,12 +374,12 @@ class RssCheck:
     friction: Fraction
     accelerations: RssAccelerations
     domain: SpeedDomain
-    result: Result
+    result: ObligationResult
     #: the headway above which a TH cage may stop braking (:func:`required_time_headway`)
     required_time_headway_s: Fraction | None
 
     @property
-    def verdict(self) -> Verdict:
+    def verdict(self) -> ProofVerdict:
         return self.result.verdict
 
     @property
@@ -434,9 +434,9 @@ class RssSweep:
     def exit_code(self) -> int:
         """0 all proved, 1 a refutation, 3 inconclusive (unknown or internal error)."""
         verdicts = {c.verdict for c in self.checks}
-        if Verdict.ERROR in verdicts or Verdict.UNKNOWN in verdicts:
+        if ProofVerdict.ERROR in verdicts or ProofVerdict.UNKNOWN in verdicts:
             return 3
-        return 1 if Verdict.REFUTED in verdicts else 0
+        return 1 if ProofVerdict.REFUTED in verdicts else 0
 
     def to_json(self) -> dict[str, Any]:
         return {"spec": {"name": self.spec_name, "sha256": self.spec_sha256},
@@ -486,7 +486,7 @@ def render(sweep: RssSweep | RssCheck) -> str:
     rows = [("mu", "a_min / a_max_brake [m/s^2]", "verdict", "TH* [s]", "counterexample / reason", "s")]
     for c in checks:
         cex = c.counterexample
-        if cex and c.verdict is Verdict.REFUTED:
+        if cex and c.verdict is ProofVerdict.REFUTED:
             g, v, w = cex["gap_m"], cex["v_host_mps"], cex["v_lead_mps"]
             detail = (f"gap={_num(_frac(g))} m, v_host={_num(_frac(v))}, v_lead={_num(_frac(w))} m/s, "
                       f"d_RSS={_num(_frac(cex.get('d_rss_m')))} m")

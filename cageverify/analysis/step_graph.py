@@ -2,7 +2,7 @@
 
 :func:`trace_step` runs :func:`~cageverify.sim.loop.closed_loop` (cage on, scripted
 lead, a fixed friction) under a recording backend: every operation becomes a
-:class:`Node` with exact rational constants, so the graph *is* the simulator's step.
+:class:`StepNode` with exact rational constants, so the graph *is* the simulator's step.
 It also finds what the encodings rely on: denominators proved positive by z3, the
 constants each quotient is compared with, and the where-nodes guarded by a cage segment.
 """
@@ -28,7 +28,7 @@ from cageverify.spec import CageSpec
 
 
 @dataclass(frozen=True)
-class Node:
+class StepNode:
     op: str
     args: tuple[int, ...] = ()
     value: Fraction | bool | None = None
@@ -46,11 +46,11 @@ class _Tracer:
     name = "bmc-trace"
 
     def __init__(self) -> None:
-        self.nodes: list[Node] = []
-        self._index: dict[Node, int] = {}
+        self.nodes: list[StepNode] = []
+        self._index: dict[StepNode, int] = {}
         self._exact = ExactOps()
 
-    def _add(self, node: Node) -> int:
+    def _add(self, node: StepNode) -> int:
         idx = self._index.get(node)
         if idx is None:
             idx = len(self.nodes)
@@ -59,20 +59,20 @@ class _Tracer:
         return idx
 
     def input(self, k: int) -> int:
-        return self._add(Node("input", (), Fraction(k)))
+        return self._add(StepNode("input", (), Fraction(k)))
 
     def _c(self, i: int) -> Fraction | bool | None:
         n = self.nodes[i]
         return n.value if n.op == "const" else None
 
     def const(self, x: Fraction) -> int:
-        return self._add(Node("const", (), Fraction(x)))
+        return self._add(StepNode("const", (), Fraction(x)))
 
     def _bconst(self, x: bool) -> int:
-        return self._add(Node("const", (), bool(x), "b"))
+        return self._add(StepNode("const", (), bool(x), "b"))
 
     def posinf(self) -> int:
-        return self._add(Node("posinf"))
+        return self._add(StepNode("posinf"))
 
     def _fold(self, op: str, *args: int) -> Any:
         vals = [self._c(a) for a in args]
@@ -84,13 +84,13 @@ class _Tracer:
         v = self._fold(op, *args)
         if v is not None:
             return self.const(v)
-        return self._add(Node(op, args))
+        return self._add(StepNode(op, args))
 
     def _bool(self, op: str, *args: int) -> int:
         v = self._fold(op, *args)
         if v is not None:
             return self._bconst(v)
-        return self._add(Node(op, args, kind="b"))
+        return self._add(StepNode(op, args, kind="b"))
 
     def add(self, a: int, b: int) -> int:
         if self._c(b) == 0:
@@ -166,7 +166,7 @@ class _Tracer:
             return b
         if a == b:
             return a
-        return self._add(Node("where", (c, a, b), kind=self.nodes[a].kind))
+        return self._add(StepNode("where", (c, a, b), kind=self.nodes[a].kind))
 
     def is_finite(self, a: int) -> int:
         return self._bconst(True)  # the encoded inputs are reals: the fault path never fires
@@ -176,7 +176,7 @@ class _Tracer:
 class StepGraph:
     """One closed-loop step as an exact graph: inputs ``gap, v, a, v_lead, action, a_lead``."""
 
-    nodes: tuple[Node, ...]
+    nodes: tuple[StepNode, ...]
     inputs: tuple[int, ...]
     outputs: Mapping[str, int]  # gap, v, a, v_lead of the post-step state
     order: tuple[int, ...]  # the live nodes, topologically
@@ -248,7 +248,7 @@ def _trace_step(spec: CageSpec, friction: Fraction, params: VehicleParams) -> St
     return StepGraph(nodes, tuple(ins), outputs, order, positive, bounds, friction, guards, depends)
 
 
-def _segment_guards(nodes: Sequence[Node], order: Sequence[int]
+def _segment_guards(nodes: Sequence[StepNode], order: Sequence[int]
             ) -> tuple[dict[int, tuple[int, str, Fraction, bool]], dict[int, frozenset[int]]]:
     """Real where-nodes whose condition compares a node with a constant (a cage segment)."""
     guards: dict[int, tuple[int, str, Fraction, bool]] = {}
@@ -274,7 +274,7 @@ def _segment_guards(nodes: Sequence[Node], order: Sequence[int]
     return guards, depends
 
 
-def _exact_z3_terms(nodes: Sequence[Node], order: Sequence[int], leaves: Mapping[int, Any]) -> dict[int, Any]:
+def _exact_z3_terms(nodes: Sequence[StepNode], order: Sequence[int], leaves: Mapping[int, Any]) -> dict[int, Any]:
     """The graph's exact z3 terms (real division and products) over the given leaves."""
     z = Z3Ops()
     t: dict[int, Any] = dict(leaves)
@@ -291,7 +291,7 @@ def _exact_z3_terms(nodes: Sequence[Node], order: Sequence[int], leaves: Mapping
     return t
 
 
-def _subgraph(nodes: Sequence[Node], root: int) -> list[int]:
+def _subgraph(nodes: Sequence[StepNode], root: int) -> list[int]:
     seen: set[int] = set()
     stack = [root]
     while stack:
@@ -305,7 +305,7 @@ def _subgraph(nodes: Sequence[Node], root: int) -> list[int]:
 _POSITIVITY_RLIMIT = 200_000  # [z3 resource units] per denominator (a linear check, ~1e3 used)
 
 
-def _positive_denominators(nodes: Sequence[Node], order: Sequence[int], ins: Sequence[int]) -> frozenset[int]:
+def _positive_denominators(nodes: Sequence[StepNode], order: Sequence[int], ins: Sequence[int]) -> frozenset[int]:
     """Denominators of live divisions that are > 0 for *every* real input, proved by z3.
 
     The rules guard each denominator (``where(0 < v, v, 1)``); the proof makes
@@ -331,7 +331,7 @@ def _positive_denominators(nodes: Sequence[Node], order: Sequence[int], ins: Seq
     return frozenset(out)
 
 
-def quotient_leaves(nodes: Sequence[Node], i: int) -> Iterator[int]:
+def quotient_leaves(nodes: Sequence[StepNode], i: int) -> Iterator[int]:
     """The divisions node i is, or selects between through where-nodes."""
     n = nodes[i]
     if n.op == "div":
@@ -341,7 +341,7 @@ def quotient_leaves(nodes: Sequence[Node], i: int) -> Iterator[int]:
         yield from quotient_leaves(nodes, n.args[2])
 
 
-def _quotient_bounds(nodes: Sequence[Node], order: Sequence[int], positive: frozenset[int]
+def _quotient_bounds(nodes: Sequence[StepNode], order: Sequence[int], positive: frozenset[int]
                      ) -> dict[int, tuple[Fraction, ...]]:
     """For every quotient with a positive denominator: the constants it is compared with."""
     found: dict[int, set[Fraction]] = {}

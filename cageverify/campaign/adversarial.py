@@ -481,7 +481,7 @@ def adversary_run(policy: Policy, *, speed_range: str, seed: int, episodes: int,
 
 
 @dataclass(frozen=True)
-class ReplayReport:
+class CaseReplay:
     case: str
     kind: str
     steps: int
@@ -615,7 +615,7 @@ def _case_dir(path: str | Path) -> Path:
     return p.parent if p.suffix == ".json" else p
 
 
-def replay_case(path: str | Path, *, policy: Policy | None = None, check_policy: bool = True) -> ReplayReport:
+def replay_case(path: str | Path, *, policy: Policy | None = None, check_policy: bool = True) -> CaseReplay:
     """Replay a saved case; raise :class:`InternalError` unless it reproduces its trace exactly.
 
     The scenario runs through :func:`~cageverify.sim.rollout.rollout` with the
@@ -669,7 +669,7 @@ def replay_case(path: str | Path, *, policy: Policy | None = None, check_policy:
             report.update(policy_checked=True, policy_matches=pdiff is None, policy_first_difference=pdiff,
                           policy_collided=pcoll, policy_max_action_diff=float(d.max()) if n else 0.0,
                           policy_first_action_diff=float(d[nz[0]]) if nz.size else 0.0)
-    return ReplayReport(**report)
+    return CaseReplay(**report)
 
 
 # ---------------------------------------------------------------- plots

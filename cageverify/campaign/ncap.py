@@ -86,7 +86,7 @@ class NcapError(InputError):
     """An NCAP case, or a request to run or render cases, that does not make sense."""
 
 
-class Kind(StrEnum):
+class CaseKind(StrEnum):
     CCRS = "CCRs"  # Car-to-Car Rear stationary
     CCRM = "CCRm"  # Car-to-Car Rear moving
     CCRB = "CCRb"  # Car-to-Car Rear braking
@@ -113,7 +113,7 @@ class NcapCase:
     """One CCR test point (full overlap). Speeds in km/h as the protocol gives them."""
 
     name: str
-    kind: Kind
+    kind: CaseKind
     v_vut_kmh: float  # [km/h] VUT test speed
     v_target_kmh: float  # [km/h] GVT speed at T0
     gap_m: float  # [m] bumper-to-bumper distance at T0
@@ -126,8 +126,8 @@ class NcapCase:
         src = f"ncap case {self.name!r}"
         if not self.name or not all(ch.isalnum() or ch in "_-." for ch in self.name):
             raise NcapError(src, "name", "expected a non-empty name of letters, digits, '_', '-', '.'")
-        if not isinstance(self.kind, Kind):
-            raise NcapError(src, "kind", f"expected one of {', '.join(k.value for k in Kind)}")
+        if not isinstance(self.kind, CaseKind):
+            raise NcapError(src, "kind", f"expected one of {', '.join(k.value for k in CaseKind)}")
         for field, value, lo, hi in (("v_vut_kmh", self.v_vut_kmh, 0.0, 288.0),
                                      ("v_target_kmh", self.v_target_kmh, 0.0, 288.0),
                                      ("target_decel_mps2", self.target_decel_mps2, -12.0, 0.0),
@@ -142,9 +142,9 @@ class NcapCase:
                              ("duration_s", self.duration_s), ("v_vut_kmh", self.v_vut_kmh)):
             if value <= 0:
                 raise NcapError(src, field, f"must be > 0, got {value:g}")
-        if self.kind is Kind.CCRS and self.v_target_kmh != 0:
+        if self.kind is CaseKind.CCRS and self.v_target_kmh != 0:
             raise NcapError(src, "v_target_kmh", "the CCRs target is stationary (0 km/h)")
-        if self.kind is Kind.CCRB:
+        if self.kind is CaseKind.CCRB:
             if self.target_decel_mps2 >= 0:
                 raise NcapError(src, "target_decel_mps2", "the CCRb target brakes: expected < 0")
         else:
@@ -165,13 +165,13 @@ class NcapCase:
 # ---------------------------------------------------------------- the cases
 
 
-def duration_s(kind: Kind, v_vut_kmh: float, v_target_kmh: float, target_decel_mps2: float) -> float:
+def duration_s(kind: CaseKind, v_vut_kmh: float, v_target_kmh: float, target_decel_mps2: float) -> float:
     """The simulated window [s]: the time the target needs to reach its final speed
     (CCRb: 1 s hold, then braking to a stop), plus the time a host braking at only
     ``WINDOW_DECEL_MPS2`` needs to come to rest from its test speed, rounded up to
     a whole second, plus ``WINDOW_MARGIN_S``."""
     settle = 0.0
-    if kind is Kind.CCRB:
+    if kind is CaseKind.CCRB:
         settle = CCRB_HOLD_S + (v_target_kmh / KMH_PER_MPS) / -target_decel_mps2
     return float(math.ceil(settle + (v_vut_kmh / KMH_PER_MPS) / WINDOW_DECEL_MPS2)) + WINDOW_MARGIN_S
 
@@ -179,9 +179,9 @@ def duration_s(kind: Kind, v_vut_kmh: float, v_target_kmh: float, target_decel_m
 def ccrs(v_vut_kmh: float, *, friction: float = FRICTION) -> NcapCase:
     """CCRs at ``v_vut_kmh``: a stationary GVT, T0 at TTC 4 s, i.e. gap = 4 s x v_VUT."""
     v = float(v_vut_kmh)
-    return NcapCase(name=f"CCRs_{_num(v)}kmh", kind=Kind.CCRS, v_vut_kmh=v, v_target_kmh=0.0,
+    return NcapCase(name=f"CCRs_{_num(v)}kmh", kind=CaseKind.CCRS, v_vut_kmh=v, v_target_kmh=0.0,
                     gap_m=T0_TTC_S * v / KMH_PER_MPS, target_decel_mps2=0.0, friction=friction,
-                    duration_s=duration_s(Kind.CCRS, v, 0.0, 0.0),
+                    duration_s=duration_s(CaseKind.CCRS, v, 0.0, 0.0),
                     grid=Grid.AEB if v <= CCRS_AEB_MAX_KMH else Grid.FCW)
 
 
@@ -189,9 +189,9 @@ def ccrm(v_vut_kmh: float, v_target_kmh: float = CCRM_TARGET_KMH, *, friction: f
     """CCRm at ``v_vut_kmh`` behind a GVT at ``v_target_kmh``, T0 at TTC 4 s:
     gap = 4 s x (v_VUT - v_GVT)."""
     v, vt = float(v_vut_kmh), float(v_target_kmh)
-    return NcapCase(name=f"CCRm_{_num(v)}kmh", kind=Kind.CCRM, v_vut_kmh=v, v_target_kmh=vt,
+    return NcapCase(name=f"CCRm_{_num(v)}kmh", kind=CaseKind.CCRM, v_vut_kmh=v, v_target_kmh=vt,
                     gap_m=T0_TTC_S * (v - vt) / KMH_PER_MPS, target_decel_mps2=0.0, friction=friction,
-                    duration_s=duration_s(Kind.CCRM, v, vt, 0.0))
+                    duration_s=duration_s(CaseKind.CCRM, v, vt, 0.0))
 
 
 def ccrb(headway_m: float, target_decel_mps2: float, speed_kmh: float = CCRB_SPEED_KMH, *,
@@ -201,9 +201,9 @@ def ccrb(headway_m: float, target_decel_mps2: float, speed_kmh: float = CCRB_SPE
     v, d, a = float(speed_kmh), float(headway_m), float(target_decel_mps2)
     if not a < 0:  # also catches NaN; the window below needs a braking target
         raise NcapError(f"ncap case CCRb_{_num(d)}m", "target_decel_mps2", f"the CCRb target brakes: expected < 0, got {a!r}")
-    return NcapCase(name=f"CCRb_{_num(d)}m_{_num(a)}mps2", kind=Kind.CCRB, v_vut_kmh=v, v_target_kmh=v,
+    return NcapCase(name=f"CCRb_{_num(d)}m_{_num(a)}mps2", kind=CaseKind.CCRB, v_vut_kmh=v, v_target_kmh=v,
                     gap_m=d, target_decel_mps2=a, friction=friction,
-                    duration_s=duration_s(Kind.CCRB, v, v, a))
+                    duration_s=duration_s(CaseKind.CCRB, v, v, a))
 
 
 def cases() -> list[NcapCase]:
@@ -223,7 +223,7 @@ def to_scenario(case: NcapCase) -> Scenario:
     # deceleration, i.e. its reference speed profile); otherwise it holds its speed throughout
     times: tuple[float, ...] = (0.0,)
     values: tuple[float, ...] = (0.0,)
-    if case.kind is Kind.CCRB:
+    if case.kind is CaseKind.CCRB:
         times, values = (0.0, CCRB_HOLD_S), (0.0, case.target_decel_mps2)
     return Scenario(name=case.name, description=_description(case), duration_s=case.duration_s,
                     friction=case.friction, gap_m=case.gap_m, v_host_mps=case.v_vut_mps,
@@ -233,9 +233,9 @@ def to_scenario(case: NcapCase) -> Scenario:
 
 def _description(case: NcapCase) -> str:
     v = _num(case.v_vut_kmh)
-    if case.kind is Kind.CCRS:
+    if case.kind is CaseKind.CCRS:
         return f"Euro NCAP CCRs: VUT at {v} km/h towards a stationary GVT, T0 at TTC 4 s, full overlap"
-    if case.kind is Kind.CCRM:
+    if case.kind is CaseKind.CCRM:
         return (f"Euro NCAP CCRm: VUT at {v} km/h behind a GVT at {_num(case.v_target_kmh)} km/h, "
                 f"T0 at TTC 4 s, full overlap")
     return (f"Euro NCAP CCRb: VUT and GVT at {v} km/h, {_num(case.gap_m)} m apart; the GVT brakes at "
@@ -252,7 +252,7 @@ def to_toml(case: NcapCase) -> str:
     :func:`to_scenario` (floats are written with ``repr``, so exactly)."""
     s = to_scenario(case)
     closing = case.v_vut_mps - case.v_target_mps
-    if case.kind is Kind.CCRB:
+    if case.kind is CaseKind.CCRB:
         start = (f"# T0: both at {_num(case.v_vut_kmh)} km/h = {s.v_host_mps:.3f} m/s, headway {_num(case.gap_m)} m;"
                  f" T0 = T_GVT_deceleration_start - 1 s (8.2.2.3).\n"
                  f"# The GVT brakes at {_num(case.target_decel_mps2)} m/s^2 from t = 1 s and stops at "
@@ -377,7 +377,7 @@ def _assess(case: NcapCase, cage_enabled: bool, cols: Mapping[str, np.ndarray], 
     eps = SPEED_ACCURACY_KMH / KMH_PER_MPS
     stopped = v < eps
     # V_VUT < V_GVT ends a CCR test while the GVT holds its speed; CCRb's GVT brakes to a stop
-    slower = (v < v_lead + eps) if case.kind is not Kind.CCRB else np.zeros(n, dtype=bool)
+    slower = (v < v_lead + eps) if case.kind is not CaseKind.CCRB else np.zeros(n, dtype=bool)
     ended = np.flatnonzero(stopped | slower)
     k_end = int(ended[0]) if ended.size else n  # first pre-step state at which the test is over
     hit = np.flatnonzero(cols["collision"])

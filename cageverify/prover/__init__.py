@@ -13,7 +13,7 @@ re-exports their public names.
 
 from __future__ import annotations
 
-from cageverify.prover.engine import Result, Verdict
+from cageverify.prover.engine import ObligationResult, ProofVerdict
 from cageverify.prover.ledger import (
     MAX_LEDGER_BYTES,
     MAX_LEDGER_ENTRIES,
@@ -30,5 +30,5 @@ from cageverify.prover.ledger import (
 from cageverify.prover.proving import ProofReport, prove, smtlib_header
 
 __all__ = ["MAX_LEDGER_BYTES", "MAX_LEDGER_ENTRIES", "MAX_SMT2_BYTES", "MAX_SMT2_DEPTH", "PENDING", "LedgerCheck",
-           "ProofReport", "Result", "ScriptRun", "Verdict", "check_ledger", "prove", "recover_ledger",
+           "ObligationResult", "ProofReport", "ProofVerdict", "ScriptRun", "check_ledger", "prove", "recover_ledger",
            "smtlib_header", "strip_cross_check", "write_ledger"]

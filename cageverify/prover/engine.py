@@ -76,7 +76,7 @@ DEFAULT_CVC5_RLIMIT = 1_000_000
 WALL_CLOCK_GUARD = "wall-clock guard"  # as cageverify.analysis.z3work.GUARD_REASON
 
 
-class Verdict(enum.Enum):
+class ProofVerdict(enum.Enum):
     PROVED = "proved"
     REFUTED = "refuted"
     UNKNOWN = "unknown"
@@ -124,10 +124,10 @@ class Query:
 
 
 @dataclass(frozen=True)
-class Result:
+class ObligationResult:
     id: str
     description: str
-    verdict: Verdict
+    verdict: ProofVerdict
     counterexample: Counterexample | None
     reason: str | None
     seconds: float
@@ -305,7 +305,7 @@ def _translated(query: Query, ctx: z3.Context) -> tuple[list[z3.BoolRef], z3.Boo
     return premises, query.conclusion.translate(ctx), {k: t.translate(ctx) for k, t in query.witnesses.items()}
 
 
-def decide(query: Query, *, rlimit: int = DEFAULT_RLIMIT, guard_s: float = DEFAULT_GUARD_S) -> Result:
+def decide(query: Query, *, rlimit: int = DEFAULT_RLIMIT, guard_s: float = DEFAULT_GUARD_S) -> ObligationResult:
     """Decide one query: vacuity check, refutation, replay, in a fresh z3 context
     under a work budget of ``rlimit`` units (module docstring)."""
     start = time.perf_counter()
@@ -313,26 +313,26 @@ def decide(query: Query, *, rlimit: int = DEFAULT_RLIMIT, guard_s: float = DEFAU
     s = fresh_solver(ctx)
     run = Budgeted(s, rlimit, guard_s)
 
-    def done(verdict: Verdict, cex: Counterexample | None = None, reason: str | None = None) -> Result:
-        return Result(query.id, query.description, verdict, cex, reason, time.perf_counter() - start,
+    def done(verdict: ProofVerdict, cex: Counterexample | None = None, reason: str | None = None) -> ObligationResult:
+        return ObligationResult(query.id, query.description, verdict, cex, reason, time.perf_counter() - start,
                       rlimit=rlimit, rlimit_count=run.used, reproducible=run.reproducible)
 
     premises, conclusion, witnesses = _translated(query, ctx)
     s.add(*premises)
     pre = run.check()
     if pre == z3.unsat:
-        return done(Verdict.UNKNOWN, reason="vacuous: the premises are unsatisfiable")
+        return done(ProofVerdict.UNKNOWN, reason="vacuous: the premises are unsatisfiable")
     if pre == z3.unknown:
-        return done(Verdict.UNKNOWN, reason=run.why if not run.reproducible else f"premises: {run.why}")
+        return done(ProofVerdict.UNKNOWN, reason=run.why if not run.reproducible else f"premises: {run.why}")
 
     run.arm()  # outside the push (Budgeted)
     s.push()
     s.add(z3.Not(conclusion))
     res = run.check()
     if res == z3.unsat:
-        return done(Verdict.PROVED)
+        return done(ProofVerdict.PROVED)
     if res == z3.unknown:
-        return done(Verdict.UNKNOWN, reason=run.why)
+        return done(ProofVerdict.UNKNOWN, reason=run.why)
 
     model = s.model()
     cex: Counterexample = {}
@@ -348,13 +348,13 @@ def decide(query: Query, *, rlimit: int = DEFAULT_RLIMIT, guard_s: float = DEFAU
         cex.pop(flag, None)
     problem = query.replay(cex)
     if problem is None:
-        return done(Verdict.REFUTED, cex)
+        return done(ProofVerdict.REFUTED, cex)
     if not exact:
-        return done(Verdict.UNKNOWN, cex,
+        return done(ProofVerdict.UNKNOWN, cex,
                     reason=f"z3's counterexample is irrational and its rational approximation "
                            f"does not replay ({problem})")
     log.error("counterexample of %s does not replay: %s", query.id, problem)
-    return done(Verdict.ERROR, cex,
+    return done(ProofVerdict.ERROR, cex,
                 reason=f"internal error: z3's counterexample does not replay ({problem})")
 
 
@@ -426,18 +426,18 @@ def cross_check(smtlib: str, name: str, rlimit: int = DEFAULT_CVC5_RLIMIT,
     return answers[0], answers[1]
 
 
-def z3_answers(result: Result) -> tuple[str, str] | None:
+def z3_answers(result: ObligationResult) -> tuple[str, str] | None:
     """What z3 answered to the two check-sats of a decided query, when known."""
-    if result.verdict is Verdict.PROVED:
+    if result.verdict is ProofVerdict.PROVED:
         return "sat", "unsat"
-    if result.verdict in (Verdict.REFUTED, Verdict.ERROR) and result.counterexample is not None:
+    if result.verdict in (ProofVerdict.REFUTED, ProofVerdict.ERROR) and result.counterexample is not None:
         return "sat", "sat"
     if result.reason and result.reason.startswith("vacuous"):
         return "unsat", "unsat"
     return None
 
 
-def reconcile(result: Result, cvc5_answers: tuple[str, str] | str) -> Result:
+def reconcile(result: ObligationResult, cvc5_answers: tuple[str, str] | str) -> ObligationResult:
     """Fold cvc5's answers into a result; a disagreement is an ERROR, loudly."""
     if isinstance(cvc5_answers, str):  # cvc5 could not run on it
         return replace(result, cross_check=f"cvc5 failed: {cvc5_answers}")
@@ -448,7 +448,7 @@ def reconcile(result: Result, cvc5_answers: tuple[str, str] | str) -> Result:
     if tuple(mine) == tuple(cvc5_answers):
         return replace(result, cross_check=note + " (agrees)")
     log.error("solver disagreement on %s: z3 %s, cvc5 %s", result.id, mine, cvc5_answers)
-    return replace(result, verdict=Verdict.ERROR,
+    return replace(result, verdict=ProofVerdict.ERROR,
                    reason=f"internal error: solvers disagree (z3: {mine[0]}, {mine[1]}; "
                           f"cvc5: {cvc5_answers[0]}, {cvc5_answers[1]})",
                    cross_check=note + " (DISAGREES)")

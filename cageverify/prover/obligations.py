@@ -251,7 +251,7 @@ def _state(qb: QueryBuilder, suffix: str = "") -> tuple[z3.ArithRef, z3.ArithRef
     return qb.real(f"gap_m{suffix}"), qb.real(f"v_host_mps{suffix}"), qb.real(f"v_lead_mps{suffix}")
 
 
-def _np_eval(spec: CageSpec, gap: Any, vh: Any, vl: Any, a: Any) -> runtime.Result:
+def _np_eval(spec: CageSpec, gap: Any, vh: Any, vl: Any, a: Any) -> runtime.CageResult:
     return runtime.evaluate(spec, [_f(gap)], [_f(vh)], [_f(vl)], [_f(a)])
 
 
@@ -285,7 +285,7 @@ def cage_full_brake_at_contact(spec: CageSpec, cage: Cage) -> Query:
 def _arbitration_query(spec: CageSpec, oid: str, description: str,
                        statement: Callable[[rules.Evaluation[Any, Any], z3.ArithRef, z3.ArithRef],
                                            tuple[list[z3.BoolRef], z3.BoolRef]],
-                       check: Callable[[runtime.Result, Fraction, bool], str | None]) -> Query:
+                       check: Callable[[runtime.CageResult, Fraction, bool], str | None]) -> Query:
     """An obligation over one physical state, a policy action and a fault flag.
 
     ``statement(evaluation, action, b_pi)`` gives extra premises and the
@@ -315,7 +315,7 @@ def _arbitration_query(spec: CageSpec, oid: str, description: str,
     return Query(oid, description, qb, extra, conclusion, witnesses, replay)
 
 
-def _np(res: runtime.Result) -> dict[str, float]:
+def _np(res: runtime.CageResult) -> dict[str, float]:
     out = {k: float(getattr(res, k)[0]) for k in ("demand", "throttle", "brake", "action")}
     out.update({f"cage:{k}": float(v[0]) for k, v in res.cage_brake.items()})
     return out
@@ -330,7 +330,7 @@ def arbitration_dominance(spec: CageSpec) -> Query:
         brake = ev.arbitration.brake
         return [], z3.And(brake >= b_pi, *[brake >= b for b in ev.cage_brakes.values()])
 
-    def check(res: runtime.Result, a: Fraction, fault: bool) -> str | None:
+    def check(res: runtime.CageResult, a: Fraction, fault: bool) -> str | None:
         r = _np(res)
         b_pi = max(-_sat(a), 0.0)
         ok = r["brake"] >= b_pi and all(r["brake"] >= r[f"cage:{c.name}"] for c in spec.cages)
@@ -348,7 +348,7 @@ def arbitration_minimality(spec: CageSpec) -> Query:
             largest = _z3_max(largest, b)
         return [], ev.arbitration.brake == largest
 
-    def check(res: runtime.Result, a: Fraction, fault: bool) -> str | None:
+    def check(res: runtime.CageResult, a: Fraction, fault: bool) -> str | None:
         r = _np(res)
         largest = max([max(-_sat(a), 0.0)] + [r[f"cage:{c.name}"] for c in spec.cages])
         return "brake is the largest demand" if r["brake"] == largest else None
@@ -366,7 +366,7 @@ def arbitration_transparency(spec: CageSpec) -> Query:
                         arb.brake == b_pi, z3.Not(arb.intervened))
         return quiet, passes
 
-    def check(res: runtime.Result, a: Fraction, fault: bool) -> str | None:
+    def check(res: runtime.CageResult, a: Fraction, fault: bool) -> str | None:
         r = _np(res)
         x = _sat(a)
         same = r["action"] == x and r["throttle"] == max(x, 0.0) and r["brake"] == max(-x, 0.0)
@@ -382,7 +382,7 @@ def arbitration_exclusive_pedals(spec: CageSpec) -> Query:
         arb = ev.arbitration
         return [], z3.Not(z3.And(arb.throttle > 0, arb.brake > 0))
 
-    def check(res: runtime.Result, a: Fraction, fault: bool) -> str | None:
+    def check(res: runtime.CageResult, a: Fraction, fault: bool) -> str | None:
         r = _np(res)
         return "pedals exclusive" if not (r["throttle"] > 0 and r["brake"] > 0) else None
 
@@ -395,7 +395,7 @@ def arbitration_fail_safe(spec: CageSpec) -> Query:
         arb = ev.arbitration
         return [ev.fault], z3.And(arb.brake == 1, arb.throttle == 0)
 
-    def check(res: runtime.Result, a: Fraction, fault: bool) -> str | None:
+    def check(res: runtime.CageResult, a: Fraction, fault: bool) -> str | None:
         r = _np(res)
         return "full braking on fault" if r["brake"] == 1.0 and r["throttle"] == 0.0 else None
 

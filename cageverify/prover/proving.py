@@ -14,9 +14,9 @@ from cageverify.io import atomic_write_text
 from cageverify.prover.engine import (
     DEFAULT_GUARD_S,
     DEFAULT_RLIMIT,
+    ObligationResult,
+    ProofVerdict,
     Query,
-    Result,
-    Verdict,
     cross_check,
     decide,
     reconcile,
@@ -35,7 +35,7 @@ class ProofReport:
     spec_name: str
     spec_sha256: str
     spec_source: str
-    results: tuple[Result, ...]
+    results: tuple[ObligationResult, ...]
     #: z3's work budget per obligation and the outer wall-clock guard [s]
     rlimit: int = DEFAULT_RLIMIT
     guard_s: float = DEFAULT_GUARD_S
@@ -45,14 +45,14 @@ class ProofReport:
         """False when the wall-clock guard cut any verdict short."""
         return all(r.reproducible for r in self.results)
 
-    def result(self, oid: str) -> Result:
+    def result(self, oid: str) -> ObligationResult:
         for r in self.results:
             if r.id == oid:
                 return r
         raise KeyError(oid)
 
     def counts(self) -> dict[str, int]:
-        out = {v.value: 0 for v in Verdict}
+        out = {v.value: 0 for v in ProofVerdict}
         for r in self.results:
             out[r.verdict.value] += 1
         return out
@@ -87,7 +87,7 @@ def smtlib_header(spec: CageSpec) -> dict[str, str]:
 def prove(spec: CageSpec, *, rlimit: int = DEFAULT_RLIMIT, guard_s: float = DEFAULT_GUARD_S,
           smtlib_dir: Path | None = None, cross_check_cvc5: bool = False,
           only: Callable[[str], bool] | None = None,
-          on_result: Callable[[Result], None] | None = None) -> ProofReport:
+          on_result: Callable[[ObligationResult], None] | None = None) -> ProofReport:
     """Decide the spec's obligations (``only`` filters by id), each in its own z3
     context under a work budget of ``rlimit`` units; ``guard_s`` is only the
     outer wall-clock guard per obligation (:mod:`cageverify.prover.engine`)."""

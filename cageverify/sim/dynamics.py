@@ -6,7 +6,7 @@ written once over :class:`~cageverify.ops.Ops`, like the cage rules, so the
 simulator runs it batched (numpy, torch, or the compiled kernel) and the
 closed-loop prover can encode it in z3 unchanged.
 
-State (all SI units):
+VehicleState (all SI units):
 
 ==============  ======  ===============================================
 ``gap_m``       m       bumper-to-bumper distance to the lead vehicle
@@ -85,15 +85,15 @@ class VehicleParams:
         return {k: str(v) for k, v in asdict(self).items()}
 
 
-class State(NamedTuple, Generic[V]):
+class VehicleState(NamedTuple, Generic[V]):
     gap_m: V
     v_host_mps: V
     a_host_mps2: V
     v_lead_mps: V
 
 
-def step(ops: Ops[V, B], state: State[V], throttle: V, brake: V, a_lead_mps2: V, mu: V,
-         params: VehicleParams) -> State[V]:
+def step(ops: Ops[V, B], state: VehicleState[V], throttle: V, brake: V, a_lead_mps2: V, mu: V,
+         params: VehicleParams) -> VehicleState[V]:
     """One sampling period of the module docstring's equations (1)-(9)."""
     c = ops.const
     gap, v, a, v_lead = state
@@ -127,12 +127,12 @@ def step(ops: Ops[V, B], state: State[V], throttle: V, brake: V, a_lead_mps2: V,
     half_dt = c(params.dt_s / 2)
     closing_sum = ops.sub(ops.add(v_lead, v_lead_next), ops.add(v, v_next))
     gap_next = ops.add(gap, ops.mul(half_dt, closing_sum))
-    return State(gap_next, v_next, a_next, v_lead_next)
+    return VehicleState(gap_next, v_next, a_next, v_lead_next)
 
 
-def collided(ops: Ops[V, B], state: State[V]) -> B:
+def collided(ops: Ops[V, B], state: VehicleState[V]) -> B:
     """Contact: the gap closed (gap <= 0)."""
     return ops.le(state.gap_m, ops.const(Fraction(0)))
 
 
-__all__ = ["State", "VehicleParams", "collided", "step"]
+__all__ = ["VehicleParams", "VehicleState", "collided", "step"]

@@ -91,7 +91,7 @@ class CageWrapper(gym.ActionWrapper[np.ndarray, np.ndarray, np.ndarray]):
     def __init__(self, env: gym.Env[np.ndarray, np.ndarray], spec: CageSpec | None = None) -> None:
         super().__init__(env)
         self.cage_spec = spec if spec is not None else resolve_spec(None)
-        self._last: runtime.Result | None = None
+        self._last: runtime.CageResult | None = None
 
     def _state(self) -> VectorFollowing:
         base = self.env.unwrapped

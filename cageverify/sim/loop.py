@@ -26,7 +26,7 @@ from typing import Any
 
 from cageverify import rules
 from cageverify.ops import Ops
-from cageverify.sim.dynamics import State, VehicleParams, step
+from cageverify.sim.dynamics import VehicleParams, VehicleState, step
 from cageverify.sim.lead import LeadParams, governor
 from cageverify.spec import CageSpec, Metric
 
@@ -71,7 +71,7 @@ def closed_loop(ops: Ops[Any, Any], spec: CageSpec, params: VehicleParams, rewar
     intervened = ops.and_(on, arb.intervened)
 
     a_lead = governor(ops, a_lead_desired, emergency, v_lead, params.dt_s, lead or LeadParams())
-    nxt = step(ops, State(gap, v, a, v_lead), throttle, brake, a_lead, mu, params)
+    nxt = step(ops, VehicleState(gap, v, a, v_lead), throttle, brake, a_lead, mu, params)
     collision = ops.le(nxt.gap_m, zero)
 
     cap = c(reward.th_cap_s)

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 from cageverify.analysis.bmc.counterexample import (
     Counterexample,
-    ReplayReport,
+    CounterexampleReplay,
     certify_collision,
     load_counterexample,
     replay,
@@ -69,6 +69,7 @@ __all__ = [
     "BmcInputError",
     "BmcResult",
     "Counterexample",
+    "CounterexampleReplay",
     "InitialBox",
     "Interval",
     "InvariantCandidate",
@@ -76,7 +77,6 @@ __all__ = [
     "InvariantFn",
     "InvariantResult",
     "LeadBounds",
-    "ReplayReport",
     "StepGraph",
     "TransitionSystem",
     "UnrollOutcome",

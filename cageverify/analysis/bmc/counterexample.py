@@ -25,7 +25,7 @@ from cageverify.analysis.query import STATE, BmcInputError, InitialBox, check_fr
 from cageverify.analysis.step_graph import StepGraph, trace_step
 from cageverify.errors import InternalError
 from cageverify.io import atomic_write_bytes, atomic_write_text
-from cageverify.prover.engine import Verdict
+from cageverify.prover.engine import ProofVerdict
 from cageverify.sim.dynamics import VehicleParams
 from cageverify.sim.policies import ReplayPolicy
 from cageverify.sim.scenario import Scenario
@@ -122,10 +122,10 @@ def load_counterexample(folder: str | Path) -> tuple[Scenario, np.ndarray]:
 
 
 @dataclass(frozen=True)
-class ReplayReport:
+class CounterexampleReplay:
     """A counterexample driven through the float64 simulator (and certified in exact reals)."""
 
-    verdict: Verdict  # REFUTED: it collides; ERROR: it does not (a claimed counterexample must)
+    verdict: ProofVerdict  # REFUTED: it collides; ERROR: it does not (a claimed counterexample must)
     collided: bool
     collision_step: int | None  # steps run until the collision (the colliding step's index + 1)
     min_gap_m: float  # smallest gap the simulator saw (pre-step states, and the final state)
@@ -175,7 +175,7 @@ def certify_by_intervals(g: StepGraph, cex: Counterexample) -> bool | None:
 
 
 def replay(spec: CageSpec, cex: Counterexample, *, params: VehicleParams | None = None,
-           trace_dir: str | Path | None = None, certify: bool = True) -> ReplayReport:
+           trace_dir: str | Path | None = None, certify: bool = True) -> CounterexampleReplay:
     """Drive the counterexample through :func:`cageverify.sim.rollout.rollout` (cage on,
     the recorded actions, the lead from the scenario). It must collide: one that does
     not is an ERROR (a claimed counterexample that is not one), never a refutation."""
@@ -196,12 +196,12 @@ def replay(spec: CageSpec, cex: Counterexample, *, params: VehicleParams | None 
     r = rows[0]
     cert = certify_collision(spec, cex, p) if certify else None
     if r.collided and cert is False:
-        return ReplayReport(Verdict.ERROR, True, r.steps, r.min_gap_m, cert,
+        return CounterexampleReplay(ProofVerdict.ERROR, True, r.steps, r.min_gap_m, cert,
                             "internal error: the float64 simulator collides but the exact model provably does not",
                             r.trace)
     if r.collided:
-        return ReplayReport(Verdict.REFUTED, True, r.steps, r.min_gap_m, cert, None, r.trace)
-    return ReplayReport(Verdict.ERROR, False, None, r.min_gap_m, cert,
+        return CounterexampleReplay(ProofVerdict.REFUTED, True, r.steps, r.min_gap_m, cert, None, r.trace)
+    return CounterexampleReplay(ProofVerdict.ERROR, False, None, r.min_gap_m, cert,
                         f"internal error: the counterexample does not collide in the simulator "
                         f"(smallest gap {r.min_gap_m:.6g} m in {r.steps} steps)", r.trace)
 

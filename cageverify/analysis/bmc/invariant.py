@@ -28,7 +28,7 @@ from cageverify.analysis.query import (
 )
 from cageverify.analysis.z3work import BudgetedSolver, model_fraction, z3_rational
 from cageverify.ops import ExactOps, Z3Ops
-from cageverify.prover.engine import Verdict
+from cageverify.prover.engine import ProofVerdict
 from cageverify.sim.dynamics import VehicleParams
 from cageverify.sim.lead import LeadParams
 from cageverify.sim.loop import RewardParams, closed_loop
@@ -153,7 +153,7 @@ INVARIANT_RLIMIT = 20_000_000
 
 @dataclass(frozen=True)
 class InvariantResult:
-    verdict: Verdict
+    verdict: ProofVerdict
     candidate: str
     description: str
     friction: Fraction
@@ -166,11 +166,11 @@ class InvariantResult:
 
     @property
     def statement(self) -> str:
-        if self.verdict is Verdict.PROVED:
+        if self.verdict is ProofVerdict.PROVED:
             return (f"proved: every state with ({self.description}) and in the domain stays so after one "
                     f"step for every action in [-1, 1] and lead acceleration in the bounds, at mu = {self.friction}, "
                     f"and every such state has gap > 0: no collision, ever, from inside it")
-        if self.verdict is Verdict.REFUTED:
+        if self.verdict is ProofVerdict.REFUTED:
             return (f"refuted: {self.reason}; the candidate is not inductive (the violating state need not be "
                     f"reachable: this refutes the candidate, not the cage)")
         return f"{self.verdict.value}: {self.reason}"
@@ -211,7 +211,7 @@ def check_invariant(spec: CageSpec, candidate: InvariantCandidate, friction: obj
         args = (st["gap"], st["v"], st["a"], st["v_lead"])
         return o.and_(candidate.holds(o, *args), dom.holds(o, *args))
 
-    def done(verdict: Verdict, reason: str | None, cex: Mapping[str, str] | None = None) -> InvariantResult:
+    def done(verdict: ProofVerdict, reason: str | None, cex: Mapping[str, str] | None = None) -> InvariantResult:
         return InvariantResult(verdict, candidate.name, candidate.description, mu, reason,
                                time.perf_counter() - start, cex, reproducible=not solver.guard_hit,
                                rlimit=rlimit, rlimit_used=solver.used)
@@ -228,9 +228,9 @@ def check_invariant(spec: CageSpec, candidate: InvariantCandidate, friction: obj
     solver.add(here)
     r = solver.check()
     if r == z3.unsat:
-        return done(Verdict.UNKNOWN, "vacuous: no state satisfies the candidate within the domain")
+        return done(ProofVerdict.UNKNOWN, "vacuous: no state satisfies the candidate within the domain")
     if r == z3.unknown:
-        return done(Verdict.UNKNOWN, f"on the premises: {solver.reason}")
+        return done(ProofVerdict.UNKNOWN, f"on the premises: {solver.reason}")
     for what, goal, with_step in (("a sufficient condition for gap > 0", s0["gap"] > 0, False),
                                   ("preserved by one step", inv(ops, s1), True)):
         solver.push()
@@ -239,7 +239,7 @@ def check_invariant(spec: CageSpec, candidate: InvariantCandidate, friction: obj
         solver.add(z3.Not(goal))
         r = solver.check()
         if r == z3.unknown:
-            return done(Verdict.UNKNOWN, f"whether the candidate {what}: {solver.reason}")
+            return done(ProofVerdict.UNKNOWN, f"whether the candidate {what}: {solver.reason}")
         if r == z3.sat:
             m = solver.model()
             vals = {n: model_fraction(m, s0[n]) for n in STATE}
@@ -247,10 +247,10 @@ def check_invariant(spec: CageSpec, candidate: InvariantCandidate, friction: obj
             cex = {k: str(v) for k, v in vals.items()}
             problem = _replay_step(spec, candidate, dom, mu, p, vals, with_step)
             if problem is None:
-                return done(Verdict.REFUTED, f"the candidate is not {what}: violated at {cex}", cex)
-            return done(Verdict.ERROR, f"internal error: z3's violation does not replay exactly ({problem})", cex)
+                return done(ProofVerdict.REFUTED, f"the candidate is not {what}: violated at {cex}", cex)
+            return done(ProofVerdict.ERROR, f"internal error: z3's violation does not replay exactly ({problem})", cex)
         solver.pop()
-    return done(Verdict.PROVED, None)
+    return done(ProofVerdict.PROVED, None)
 
 
 def _replay_step(spec: CageSpec, candidate: InvariantCandidate, dom: InvariantDomain, mu: Fraction,

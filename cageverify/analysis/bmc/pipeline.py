@@ -20,7 +20,7 @@ import numpy as np
 from cageverify.analysis import paving
 from cageverify.analysis.bmc.counterexample import (
     Counterexample,
-    ReplayReport,
+    CounterexampleReplay,
     replay,
     write_counterexample,
 )
@@ -39,7 +39,7 @@ from cageverify.analysis.query import (
     query_seed,
 )
 from cageverify.analysis.z3work import GUARD_REASON
-from cageverify.prover.engine import Verdict
+from cageverify.prover.engine import ProofVerdict
 from cageverify.sim.dynamics import VehicleParams
 from cageverify.spec import CageSpec
 
@@ -48,11 +48,11 @@ from cageverify.spec import CageSpec
 class BmcResult:
     """The answer to one BMC query, with what exactly it covers."""
 
-    verdict: Verdict
+    verdict: ProofVerdict
     horizon_steps: int
     proved_steps: int  # no collision at steps 1..proved_steps is proved (= horizon_steps when PROVED)
     counterexample: Counterexample | None
-    replay: ReplayReport | None
+    replay: CounterexampleReplay | None
     reason: str | None
     method: str  # "intervals", "falsifier", "z3", or "none"
     seconds: float
@@ -71,7 +71,7 @@ class BmcResult:
     def refutation_model(self) -> str | None:
         """For a refutation: "exact" when the exact real-arithmetic model (the one proofs are
         about) is certified to collide too, "float64" when only the simulator is known to."""
-        if self.verdict is not Verdict.REFUTED:
+        if self.verdict is not ProofVerdict.REFUTED:
             return None
         return "exact" if self.replay is not None and self.replay.certified is True else "float64"
 
@@ -89,12 +89,12 @@ class BmcResult:
         scope = ("every initial state in the box" if not self.box.is_point else "the initial state")
         adv = (f"every action sequence in [-1, 1]^{n} and every lead acceleration sequence in "
                f"[{self.lead.a_min_mps2}, {self.lead.a_max_mps2}]^{n} m/s^2 (friction-capped), mu = {self.friction}")
-        if self.verdict is Verdict.PROVED:
+        if self.verdict is ProofVerdict.PROVED:
             tail = (" Both vehicles are also proved stopped at step N." if self.stopped_at_horizon
                     else " Nothing is claimed past step N.")
             return (f"proved: for {scope}, {adv}, the exact real-arithmetic model keeps gap > 0 "
                     f"at every step 1..{n} (t <= {t:g} s).{tail}")
-        if self.verdict is Verdict.REFUTED:
+        if self.verdict is ProofVerdict.REFUTED:
             cex = self.counterexample
             assert cex is not None
             if self.refutation_model == "exact":
@@ -103,7 +103,7 @@ class BmcResult:
             return (f"refuted in the float64 simulator only: a state in the box and adversary sequences that "
                     f"collide there after {cex.steps} steps; whether the exact real-arithmetic model (the one "
                     f"proofs are about) collides too is undecided.")
-        if self.verdict is Verdict.UNKNOWN:
+        if self.verdict is ProofVerdict.UNKNOWN:
             return f"unknown: no collision at steps 1..{self.proved_steps} is proved; {self.reason}"
         return f"error: {self.reason}"
 
@@ -154,8 +154,8 @@ def bmc(spec: CageSpec, box: InitialBox, friction: object, *, lead: LeadBounds |
     base = {"box": box, "friction": mu, "lead": lb, "dt_s": p.dt_s, "horizon_steps": n}
     work: dict[str, int] = {}
 
-    def done(verdict: Verdict, *, proved: int, method: str, cex: Counterexample | None = None,
-             rep: ReplayReport | None = None, reason: str | None = None, stopped: bool | None = None,
+    def done(verdict: ProofVerdict, *, proved: int, method: str, cex: Counterexample | None = None,
+             rep: CounterexampleReplay | None = None, reason: str | None = None, stopped: bool | None = None,
              extra: Mapping[str, Any] | None = None, guard_hit: bool = False) -> BmcResult:
         stats = {**ts.encoder.stats.to_json(), **(extra or {})}
         return BmcResult(verdict, proved_steps=proved, counterexample=cex, replay=rep, reason=reason,
@@ -163,7 +163,7 @@ def bmc(spec: CageSpec, box: InitialBox, friction: object, *, lead: LeadBounds |
                          stats=stats, reproducible=not guard_hit, budget=budget_json(cfg), work=dict(work),
                          **base)  # type: ignore[arg-type]
 
-    def replayed(cex: Counterexample) -> ReplayReport:
+    def replayed(cex: Counterexample) -> CounterexampleReplay:
         if replay_dir is not None:
             write_counterexample(cex, replay_dir)
         return replay(spec, cex, params=p, trace_dir=replay_dir)
@@ -172,21 +172,21 @@ def bmc(spec: CageSpec, box: InitialBox, friction: object, *, lead: LeadBounds |
         cex = falsify(spec, box, mu, lead=lb, params=p, horizon_steps=n)
         if cex is not None:
             rep = replayed(cex)
-            if rep.verdict is Verdict.REFUTED:
-                return done(Verdict.REFUTED, proved=0, method="falsifier", cex=cex, rep=rep)
-            return done(Verdict.ERROR, proved=0, method="falsifier", cex=cex, rep=rep,
+            if rep.verdict is ProofVerdict.REFUTED:
+                return done(ProofVerdict.REFUTED, proved=0, method="falsifier", cex=cex, rep=rep)
+            return done(ProofVerdict.ERROR, proved=0, method="falsifier", cex=cex, rep=rep,
                         reason=f"the falsifier's collision does not replay: {rep.reason}")
     k_iv = interval_proof(ts) if cfg.use_intervals else 0
     if k_iv >= n:
-        return done(Verdict.PROVED, proved=n, method="intervals", stopped=False if lb.a_max_mps2 > 0 else None)
+        return done(ProofVerdict.PROVED, proved=n, method="intervals", stopped=False if lb.a_max_mps2 > 0 else None)
     if cfg.falsify and cfg.search_candidates > 0:
         cex = search_falsify(spec, box, mu, lead=lb, params=p, horizon_steps=n, candidates=cfg.search_candidates,
                              seed=query_seed(spec, box, mu, lb))
         if cex is not None:
             rep = replayed(cex)
-            if rep.verdict is Verdict.REFUTED:
-                return done(Verdict.REFUTED, proved=0, method="search", cex=cex, rep=rep)
-            return done(Verdict.ERROR, proved=0, method="search", cex=cex, rep=rep,
+            if rep.verdict is ProofVerdict.REFUTED:
+                return done(ProofVerdict.REFUTED, proved=0, method="search", cex=cex, rep=rep)
+            return done(ProofVerdict.ERROR, proved=0, method="search", cex=cex, rep=rep,
                         reason=f"the random search's collision does not replay: {rep.reason}")
     paving_note = ""
     if cfg.paving_budget > 0:
@@ -194,35 +194,35 @@ def bmc(spec: CageSpec, box: InitialBox, friction: object, *, lead: LeadBounds |
         work["paving_boxes"] = pav.evaluations
         extra_pav = {"paving": pav.to_json()}
         if pav.proved:
-            return done(Verdict.PROVED, proved=n, method="paving", stopped=False if lb.a_max_mps2 > 0 else None,
+            return done(ProofVerdict.PROVED, proved=n, method="paving", stopped=False if lb.a_max_mps2 > 0 else None,
                         extra=extra_pav)
         if pav.guard_hit:  # what the paving would have proved with more time is not known
-            return done(Verdict.UNKNOWN, proved=max(k_iv, pav.proved_steps), method="paving", extra=extra_pav,
+            return done(ProofVerdict.UNKNOWN, proved=max(k_iv, pav.proved_steps), method="paving", extra=extra_pav,
                         reason=f"{GUARD_REASON} ({cfg.guard_s:g} s) during the paving", guard_hit=True)
         k_iv = max(k_iv, pav.proved_steps)
         paving_note = f"; paving: {pav.reason}"
     if not cfg.use_z3:
-        return done(Verdict.UNKNOWN, proved=k_iv, method="none",
+        return done(ProofVerdict.UNKNOWN, proved=k_iv, method="none",
                     reason=f"z3 not run; intervals and paving prove {k_iv} steps, the falsifiers found nothing"
                            f"{paving_note}")
     out = decide(ts, guard_deadline=guard, proved_upto=k_iv)
     work["z3_rlimit"] = out.rlimit_used
     if out.kind == "proved":
-        return done(Verdict.PROVED, proved=n, method="z3", stopped=out.stopped)
+        return done(ProofVerdict.PROVED, proved=n, method="z3", stopped=out.stopped)
     if out.kind == "unknown":
         both = max(out.depth, k_iv)
-        return done(Verdict.UNKNOWN, proved=both, method="z3", guard_hit=out.guard_hit,
+        return done(ProofVerdict.UNKNOWN, proved=both, method="z3", guard_hit=out.guard_hit,
                     reason=f"{out.reason} (collision-free proved for {both} steps: z3 {out.depth}, "
                            f"intervals and paving {k_iv}){paving_note}")
     assert out.model is not None
     cex = counterexample_from_model(ts, out.model, out.hit)
     rep = replayed(cex)
-    if rep.verdict is Verdict.REFUTED:
-        return done(Verdict.REFUTED, proved=out.depth, method="z3", cex=cex, rep=rep,
+    if rep.verdict is ProofVerdict.REFUTED:
+        return done(ProofVerdict.REFUTED, proved=out.depth, method="z3", cex=cex, rep=rep,
                     extra={"margin_m": str(out.margin)})
     if rep.collided:  # collides in float64 but the exact model provably not: a contradiction
-        return done(Verdict.ERROR, proved=out.depth, method="z3", cex=cex, rep=rep, reason=rep.reason)
-    return done(Verdict.UNKNOWN, proved=max(out.depth, k_iv), method="z3", cex=cex, rep=rep,
+        return done(ProofVerdict.ERROR, proved=out.depth, method="z3", cex=cex, rep=rep, reason=rep.reason)
+    return done(ProofVerdict.UNKNOWN, proved=max(out.depth, k_iv), method="z3", cex=cex, rep=rep,
                 reason=(f"the over-approximation collides at step {out.hit} (gap <= -{out.margin} m) "
                         f"but the candidate does not replay (smallest simulated gap {rep.min_gap_m:.4g} m): "
                         f"spurious, a relaxation artefact"))
