@@ -433,7 +433,7 @@ def envelope(evidence_dir: str | Path, result_json_path: str | Path, summary: Ma
                         verdict=_verdict_of_counts(n["proved"], n["refuted"], n["unknown"], n["error"]),
                         title=f"Bounded model checking of the caged closed loop ({s.name})",
                         about={"spec": _spec_file(s), **_code("analysis/envelope.py", "analysis/bmc",
-                                                              "analysis/paving.py", "analysis/query.py",
+                                                              "analysis/paving", "analysis/query.py",
                                                               "analysis/step_graph.py", "analysis/interval.py",
                                                               "analysis/enclosure.py", "analysis/certify.py",
                                                               "analysis/z3work.py", "sim/dynamics.py", "rules.py",

@@ -1,127 +1,39 @@
-"""Reachability of the caged closed loop by box paving: vectorised interval arithmetic.
-
-The states reachable at each step, for every action and lead acceleration, as a union
-of boxes over (gap, v, a, v_lead), mapped all at once through the traced step
-(:class:`~cageverify.analysis.step_graph.StepGraph`) in outward-rounded interval
-arithmetic, split where a cage decision is undecided and merged on a grid. If no box
-reaches gap <= 0 within the horizon, the exact real-arithmetic model is proved
-collision-free; a box that does is no counterexample (the union over-approximates).
-The design and its measured cost: docs/closed_loop.md.
-"""
+"""The step graph prepared for vectorised interval evaluation of many boxes at once
+(:class:`BatchGraph`): linear combinations kept exact, decisions per box, narrowing
+(docs/closed_loop.md)."""
 
 from __future__ import annotations
 
-import contextlib
 import functools
 import math
-import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from fractions import Fraction
 from typing import Any
 
 import numpy as np
 
-from cageverify.analysis.interval import Interval
-from cageverify.analysis.query import STATE, InitialBox
+from cageverify.analysis.paving.arrays import (
+    Arr,
+    Iv,
+    Tri,
+    const_bounds,
+    const_boxes,
+    iv_mul,
+    iv_recip,
+    iv_square,
+    next_down,
+    next_up,
+    sub_down,
+    sub_up,
+    take_boxes,
+)
 from cageverify.analysis.step_graph import StepGraph, dependents_of
 from cageverify.errors import InternalError
 
 _INF = math.inf
-_QUIET = contextlib.nullcontext()  # the evaluation runs under one np.errstate(all="ignore")
 _U = 2.0 ** -52  # bounds the relative rounding error of one float operation, with room
 _CASE_DEPTH = 0  # default case splits on undecided min/max atoms per linear combination (see _form_iv)
-
-#: merge grids at resolution 1, per state dimension (gap [m], v [m/s], a [m/s^2], v_lead [m/s]):
-#: ("geo", c, rho) has cells ~ rho c wide near 0 and ~ rho |x| far from it (relative precision,
-#: where TH = gap / v and TTC are decided); ("lin", w) has cells w wide. "fast" is coarse in
-#: speed and cheap; "creep" resolves a host crawling off from rest, where TH and TTC blow up.
-GRIDS: dict[str, tuple[tuple[Any, ...], ...]] = {
-    "fast": (("geo", 1.0, 0.1), ("lin", 1.0), ("lin", 4.0), ("lin", 4.0)),
-    "creep": (("geo", 1.0, 0.1), ("geo", 1.0, 0.1), ("lin", 1.0), ("geo", 1.0, 0.1)),
-}
-#: what :func:`prove` tries, in order, until one proves the horizon: (grid, resolution, case depth)
-PORTFOLIO: tuple[tuple[str, float, int], ...] = (("fast", 8.0, 0), ("fast", 4.0, 0), ("creep", 4.0, 1), ("creep", 2.0, 1))
-
-
-def _grid_coords(x: Arr, grid: Sequence[tuple[Any, ...]], resolution: float) -> Arr:
-    """State coordinates (boxes x 4) in cell units of a merge grid."""
-    out = np.empty_like(x)
-    for j, g in enumerate(grid):
-        if g[0] == "geo":
-            _, c, rho = g
-            out[:, j] = np.sign(x[:, j]) * np.log1p(np.abs(x[:, j]) / c) / (rho * resolution)
-        else:
-            out[:, j] = x[:, j] / (g[1] * resolution)
-    return out
-
-
-Arr = np.ndarray
-Iv = tuple[Arr, Arr]  # (lo, hi), one entry per box
-Tri = Arr  # int8: 1 true, 0 false, -1 undecided
-
-
-def _dn(x: Arr) -> Arr:
-    return np.nextafter(x, -_INF)
-
-
-def _up(x: Arr) -> Arr:
-    return np.nextafter(x, _INF)
-
-
-def _sub_dn(a: Arr, b: Arr) -> Arr:
-    """a - b rounded down: the float difference, stepped down only where it is inexact
-    (TwoSum's error term), so an exact 0 stays 0."""
-    with _QUIET:
-        s = a - b
-        bb = s - a
-        err = (a - (s - bb)) + (-b - bb)
-    return np.where(np.isfinite(s) & (err < 0), _dn(s), np.where(np.isnan(s), -_INF, s))
-
-
-def _sub_up(a: Arr, b: Arr) -> Arr:
-    with _QUIET:
-        s = a - b
-        bb = s - a
-        err = (a - (s - bb)) + (-b - bb)
-    return np.where(np.isfinite(s) & (err > 0), _up(s), np.where(np.isnan(s), _INF, s))
-
-
-def _const_iv(x: Fraction) -> tuple[float, float]:
-    iv = Interval.of(x)
-    return iv.lo, iv.hi
-
-
-def _mulb(a: Arr, b: Arr) -> Arr:
-    with _QUIET:
-        p = a * b
-    return np.where((a == 0) | (b == 0), 0.0, p)  # a bound of 0 times an unbounded one: 0
-
-
-def _iv_mul(a: Iv, b: Iv) -> Iv:
-    ps = [_mulb(x, y) for x in a for y in b]
-    lo = np.minimum(np.minimum(ps[0], ps[1]), np.minimum(ps[2], ps[3]))
-    hi = np.maximum(np.maximum(ps[0], ps[1]), np.maximum(ps[2], ps[3]))
-    return _dn(lo), _up(hi)
-
-
-def _iv_square(a: Iv) -> Iv:
-    lo, hi = a
-    with _QUIET:
-        l2, h2 = lo * lo, hi * hi
-    out_lo = np.where(lo >= 0, l2, np.where(hi <= 0, h2, 0.0))
-    out_hi = np.where(lo >= 0, h2, np.where(hi <= 0, l2, np.maximum(l2, h2)))
-    return np.where(out_lo > 0, _dn(out_lo), out_lo), _up(out_hi)
-
-
-def _iv_recip(b: Iv, positive: bool) -> Iv:
-    lo, hi = b
-    with _QUIET:
-        r_lo = np.where(np.isfinite(hi), 1.0 / hi, 0.0)
-        r_hi = np.where(lo == 0, _INF, 1.0 / np.where(lo == 0, 1.0, lo))
-    ok = (lo > 0) | (hi < 0) | (positive & (lo >= 0))
-    r_lo, r_hi = _dn(r_lo), _up(r_hi)
-    return np.where(ok, r_lo, -_INF), np.where(ok, r_hi, _INF)
 
 
 @dataclass(frozen=True)
@@ -333,8 +245,8 @@ class BatchGraph:
                     if sc > score:
                         best, score = k, sc
         err = (4 * f.nops + 4 * terms + 8) * _U * bound
-        lo = _dn(lo - err)
-        hi = _up(hi + err)
+        lo = next_down(lo - err)
+        hi = next_up(hi + err)
         lo = np.where(np.isnan(lo), -_INF, lo)
         hi = np.where(np.isnan(hi), _INF, hi)
         if best is None:
@@ -365,15 +277,15 @@ class BatchGraph:
         op, args = node.op, node.args
         if op == "const":
             assert isinstance(node.value, Fraction)
-            lo, hi = _const_iv(node.value)
+            lo, hi = const_bounds(node.value)
             return np.full(n, lo), np.full(n, hi)
         lf = self.lin.get(i)
         if lf is not None:
             return self._linear_iv(lf, vals, n)
         if op == "mul":
-            return _iv_square(vals[args[0]]) if args[0] == args[1] else _iv_mul(vals[args[0]], vals[args[1]])
+            return iv_square(vals[args[0]]) if args[0] == args[1] else iv_mul(vals[args[0]], vals[args[1]])
         if op == "div":
-            return _iv_mul(vals[args[0]], _iv_recip(vals[args[1]], args[1] in self.g.positive))
+            return iv_mul(vals[args[0]], iv_recip(vals[args[1]], args[1] in self.g.positive))
         if op in ("maximum", "minimum"):
             (al, ah), (bl, bh) = vals[args[0]], vals[args[1]]
             b_le_a = self._cmp("le", args[1], args[0], vals, n) == 1
@@ -392,7 +304,7 @@ class BatchGraph:
     def _cmp(self, op: str, x: int, y: int, vals: Mapping[int, Any], n: int) -> Tri:
         (xl, xh), (yl, yh) = vals[x], vals[y]
         fx, fy = self.forms.get(x), self.forms.get(y)
-        dl, dh = _sub_dn(xl, yh), _sub_up(xh, yl)  # the plain difference, rounded outward
+        dl, dh = sub_down(xl, yh), sub_up(xh, yl)  # the plain difference, rounded outward
         if fx is not None and fy is not None and (x in self.lin or y in self.lin or ("sel", x) in vals
                                                   or ("sel", y) in vals):
             # a combination can cancel what the plain difference counts twice
@@ -447,7 +359,7 @@ class BatchGraph:
         if self.g.nodes[x].kind != "r":
             return lo, hi
         idx = np.nonzero(und)[0]
-        sub = {k: _take(v, idx) for k, v in vals.items()}
+        sub = {k: take_boxes(v, idx) for k, v in vals.items()}
         m = len(idx)
         parts_lo: list[Arr] = []
         parts_hi: list[Arr] = []
@@ -521,27 +433,27 @@ class BatchGraph:
 
         if op == "add":
             (pl, ph), (ql, qh) = get(args[0]), get(args[1])
-            push(args[0], _dn(nl - qh), _up(nh - ql))
+            push(args[0], next_down(nl - qh), next_up(nh - ql))
             (pl, ph) = get(args[0])
-            push(args[1], _dn(nl - ph), _up(nh - pl))
+            push(args[1], next_down(nl - ph), next_up(nh - pl))
         elif op == "sub":  # x = p - q
             (pl, ph), (ql, qh) = get(args[0]), get(args[1])
-            push(args[0], _dn(nl + ql), _up(nh + qh))
+            push(args[0], next_down(nl + ql), next_up(nh + qh))
             (pl, ph) = get(args[0])
-            push(args[1], _dn(pl - nh), _up(ph - nl))
+            push(args[1], next_down(pl - nh), next_up(ph - nl))
         elif op == "neg":
             push(args[0], -nh, -nl)
         elif op == "mul":
             for k, o in ((0, 1), (1, 0)):
                 c = self.g.nodes[args[o]]
                 if c.op == "const" and isinstance(c.value, Fraction) and c.value != 0:
-                    r = _iv_mul((nl, nh), _const_arr(1 / c.value, m))
+                    r = iv_mul((nl, nh), const_boxes(1 / c.value, m))
                     push(args[k], *r)
                     break
         elif op == "div":
             c = self.g.nodes[args[1]]
             if c.op == "const" and isinstance(c.value, Fraction) and c.value != 0:
-                push(args[0], *_iv_mul((nl, nh), _const_arr(c.value, m)))
+                push(args[0], *iv_mul((nl, nh), const_boxes(c.value, m)))
         elif op == "maximum":  # max(p, q) in [L, U]: both <= U; one that alone can reach L is >= L
             (pl, ph), (ql, qh) = get(args[0]), get(args[1])
             push(args[0], -inf, nh)
@@ -556,17 +468,6 @@ class BatchGraph:
             push(args[1], -inf, np.where(pl > nh, nh, inf))
 
 
-def _const_arr(x: Fraction, m: int) -> Iv:
-    lo, hi = _const_iv(x)
-    return np.full(m, lo), np.full(m, hi)
-
-
-def _take(v: Any, idx: Arr) -> Any:
-    if isinstance(v, tuple):
-        return v[0][idx], v[1][idx]
-    return v[idx]
-
-
 def batch_graph(g: StepGraph) -> BatchGraph:
     """The vectorised evaluator of ``g``, built once and kept on the graph itself."""
     got = g.memo.get("batch")
@@ -576,191 +477,4 @@ def batch_graph(g: StepGraph) -> BatchGraph:
     return got
 
 
-# ================================================================= boxes
-
-
-def initial_boxes(box: InitialBox, splits: tuple[int, int, int] = (1, 1, 1)) -> tuple[Arr, Arr]:
-    """Enclosures over (gap, v, a, v_lead) of a grid of sub-boxes of ``box`` (speed x
-    headway or gap x closing, split in ``splits`` parts each): their union covers the box."""
-    def parts(lo: Fraction, hi: Fraction, k: int) -> list[tuple[Fraction, Fraction]]:
-        if lo == hi or k <= 1:
-            return [(lo, hi)]
-        return [(lo + (hi - lo) * j / k, lo + (hi - lo) * (j + 1) / k) for j in range(k)]
-
-    gap_pair = box.time_headway_s if box.time_headway_s is not None else box.gap_m
-    assert gap_pair is not None
-    los, his = [], []
-    for v in parts(*box.v_host_mps, splits[0]):
-        for gp in parts(*gap_pair, splits[1]):
-            for cl in parts(*box.closing_mps, splits[2]):
-                if box.time_headway_s is not None:
-                    sub = InitialBox(v_host_mps=v, time_headway_s=gp, closing_mps=cl, a_host_mps2=box.a_host_mps2)
-                else:
-                    sub = InitialBox(v_host_mps=v, gap_m=gp, closing_mps=cl, a_host_mps2=box.a_host_mps2)
-                g0, g1 = sub.gap_bounds()
-                l0, l1 = sub.v_lead_bounds()
-                ivs = [Interval.span(g0, g1), Interval.span(*sub.v_host_mps), Interval.span(*sub.a_host_mps2),
-                       Interval.span(l0, l1)]
-                los.append([x.lo for x in ivs])
-                his.append([x.hi for x in ivs])
-    return np.array(los, dtype=float), np.array(his, dtype=float)
-
-
-@dataclass(frozen=True)
-class PavingResult:
-    proved_steps: int  # steps 1..proved_steps proved collision-free
-    horizon_steps: int
-    reason: str | None  # why it stopped short (None when the whole horizon is proved)
-    max_boxes: int  # the largest union carried between two steps
-    evaluations: int  # work spent: boxes mapped through the step plus BATCH_COST per pass
-    seconds: float
-    resolution: float  # the cell-width factor that was used
-    grid: str = "fast"  # the merge grid that was used (GRIDS)
-    guard_hit: bool = False  # the wall-clock guard stopped it (not reproducible)
-
-    @property
-    def proved(self) -> bool:
-        return self.proved_steps >= self.horizon_steps
-
-    def to_json(self) -> dict[str, Any]:
-        return {"proved_steps": self.proved_steps, "horizon_steps": self.horizon_steps, "reason": self.reason,
-                "max_boxes": self.max_boxes, "evaluations": self.evaluations, "seconds": round(self.seconds, 4),
-                "grid": self.grid, "resolution": self.resolution, "guard_hit": self.guard_hit}
-
-
-def _widths(lo: Arr, hi: Arr, grid: Sequence[tuple[Any, ...]], resolution: float) -> Arr:
-    with np.errstate(invalid="ignore"):
-        w = _grid_coords(hi, grid, resolution) - _grid_coords(lo, grid, resolution)
-    return np.where(np.isnan(w), np.inf, w)
-
-
-def _split(lo: Arr, hi: Arr, grid: Sequence[tuple[Any, ...]], resolution: float) -> tuple[Arr, Arr]:
-    """Bisect every box along its widest dimension, measured in grid cells."""
-    dim = np.argmax(_widths(lo, hi, grid, resolution), axis=1)
-    r = np.arange(len(lo))
-    mid = (lo[r, dim] + hi[r, dim]) / 2
-    lo2, hi2 = lo.copy(), hi.copy()
-    hi_a = hi.copy()
-    hi_a[r, dim] = mid
-    lo2[r, dim] = mid
-    return np.concatenate([lo, lo2]), np.concatenate([hi_a, hi2])
-
-
-def _merge(lo: Arr, hi: Arr, grid: Sequence[tuple[Any, ...]], resolution: float) -> tuple[Arr, Arr]:
-    """Replace the boxes whose centres share a grid cell by their hull."""
-    if len(lo) <= 1:
-        return lo, hi
-    with np.errstate(invalid="ignore"):
-        key = np.floor(_grid_coords((lo + hi) / 2, grid, resolution))
-    key = np.where(np.isfinite(key), key, 0).astype(np.int64)
-    _, inv = np.unique(key, axis=0, return_inverse=True)
-    inv = inv.reshape(-1)
-    k = int(inv.max()) + 1
-    mlo = np.full((k, lo.shape[1]), _INF)
-    mhi = np.full((k, lo.shape[1]), -_INF)
-    np.minimum.at(mlo, inv, lo)
-    np.maximum.at(mhi, inv, hi)
-    return mlo, mhi
-
-
-#: [work units] the charge for one vectorised pass over the graph, on top of one unit per box:
-#: a pass costs about as much as this many boxes (numpy's per-call overhead), so the budget
-#: follows the time a query takes on a given machine, but counts work, never seconds
-BATCH_COST = 64
-
-
-def pave(graph: StepGraph, box: InitialBox, inputs: Mapping[str, Interval], horizon_steps: int, *,
-         budget: int, guard_deadline: float | None = None, grid: str = "fast", resolution: float = 4.0, case_depth: int = 0, max_boxes: int = 4000,
-         split_depth: int = 3, max_width: float = 4.0,
-         initial_splits: tuple[int, int, int] = (2, 2, 2),
-         progress: Callable[[int, int], None] | None = None) -> PavingResult:
-    """Prove steps 1..horizon_steps collision-free by paving (docs/closed_loop.md), or say
-    how far it got. ``inputs``: the enclosures of "action" and "a_lead". ``budget``: at
-    most this many work units are spent (a box mapped through the step is one, a pass over
-    the graph BATCH_COST more; work, never seconds:
-    the answer is the same on any machine); ``guard_deadline``: an optional outer
-    wall-clock guard (a result it stops has ``guard_hit``)."""
-    start = time.perf_counter()
-    bg = batch_graph(graph)
-    cells = GRIDS[grid]
-    lo, hi = initial_boxes(box, initial_splits)
-    a_act, a_lead = inputs["action"], inputs["a_lead"]
-    gap_out = [graph.outputs[s] for s in STATE]
-    conds = bg.guard_conditions
-    evaluations = 0
-    peak = len(lo)
-
-    def result(k: int, reason: str | None, guard_hit: bool = False) -> PavingResult:
-        return PavingResult(k, horizon_steps, reason, peak, evaluations, time.perf_counter() - start, resolution,
-                            grid, guard_hit)
-
-    for k in range(horizon_steps):
-        out_lo: list[Arr] = []
-        out_hi: list[Arr] = []
-        plo, phi = lo, hi
-        for depth in range(split_depth + 1):
-            m = len(plo)
-            cost = m + BATCH_COST
-            if evaluations + cost > budget:
-                return result(k, f"paving work budget exhausted at step {k + 1}")
-            if guard_deadline is not None and time.perf_counter() > guard_deadline:
-                return result(k, f"wall-clock guard at step {k + 1}", guard_hit=True)
-            ins = [(plo[:, j], phi[:, j]) for j in range(4)]
-            ins += [(np.full(m, a_act.lo), np.full(m, a_act.hi)), (np.full(m, a_lead.lo), np.full(m, a_lead.hi))]
-            vals = bg.evaluate(ins, case_depth)
-            evaluations += cost
-            nlo = np.stack([vals[o][0] for o in gap_out], axis=1)
-            nhi = np.stack([vals[o][1] for o in gap_out], axis=1)
-            bad = ~(nlo[:, 0] > 0)
-            und = np.zeros(m, dtype=bool)
-            for c in conds:
-                und |= vals[c] == -1
-            wmax = _widths(plo, phi, cells, resolution).max(axis=1)
-            want = ((bad | und) & (wmax > 1) | (wmax > max_width)) & (depth < split_depth)
-            if (bad & ~want).any():
-                return result(k, f"a box reaches gap <= 0 at step {k + 1} "
-                                 f"(the union over-approximates: not a counterexample)")
-            out_lo.append(nlo[~want])
-            out_hi.append(nhi[~want])
-            if not want.any():
-                break
-            plo, phi = _split(plo[want], phi[want], cells, resolution)
-        lo, hi = _merge(np.concatenate(out_lo), np.concatenate(out_hi), cells, resolution)
-        if not np.isfinite(lo).all() or not np.isfinite(hi).all():
-            return result(k + 1, f"an enclosure became unbounded at step {k + 1}")
-        peak = max(peak, len(lo))
-        if len(lo) > max_boxes:
-            return result(k + 1, f"more than {max_boxes} boxes at step {k + 1}")
-        if progress is not None:
-            progress(k + 1, len(lo))
-    return result(horizon_steps, None)
-
-
-def prove(graph: StepGraph, box: InitialBox, inputs: Mapping[str, Interval], horizon_steps: int, *,
-          budget: int, guard_deadline: float | None = None,
-          portfolio: Sequence[tuple[str, float, int]] = PORTFOLIO) -> PavingResult:
-    """Run :func:`pave` with each (grid, resolution) of the portfolio until one proves the
-    horizon or the ``budget`` (boxes mapped, over the whole portfolio) is spent; the
-    result that proved the most steps (its time and work are the whole portfolio's)."""
-    start = time.perf_counter()
-    best: PavingResult | None = None
-    spent = 0
-    guard_hit = False
-    for grid, res, depth in portfolio:
-        if spent >= budget:
-            break
-        r = pave(graph, box, inputs, horizon_steps, budget=budget - spent, guard_deadline=guard_deadline,
-                 grid=grid, resolution=res, case_depth=depth)
-        spent += r.evaluations
-        guard_hit = guard_hit or r.guard_hit
-        if best is None or r.proved_steps > best.proved_steps:
-            best = r
-        if r.proved or r.guard_hit:
-            break
-    if best is None:
-        best = PavingResult(0, horizon_steps, "no paving budget", 0, 0, 0.0, 0.0, "none")
-    return PavingResult(best.proved_steps, best.horizon_steps, best.reason, best.max_boxes, spent,
-                        time.perf_counter() - start, best.resolution, best.grid, guard_hit and not best.proved)
-
-
-__all__ = ["GRIDS", "PORTFOLIO", "BatchGraph", "PavingResult", "batch_graph", "initial_boxes", "pave", "prove"]
+__all__ = ["BatchGraph", "batch_graph"]
