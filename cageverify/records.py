@@ -681,7 +681,7 @@ def adversarial(evidence_dir: str | Path, out_dir: str | Path, rows: Sequence[Ma
         captions[str(p)] = (f"Adversarial test, {group} models, lead speed range '{rng}': the minimum time "
                             "headway of every adversary training episode (mean and spread over adversaries).")
     about: dict[str, str | Path] = {**_campaign_policies(out, [str(r["label"]) for r in rows]),
-                                    **_code("sim", "campaign/adversarial.py", "train/a2c.py")}
+                                    **_code("sim", "campaign/adversarial", "train/a2c.py")}
     if caged:
         about.update({"spec": _spec_file(_resolve_spec(config.get("spec"))), **_code("rules.py")})
     return write_record(evidence_dir, id="EV-adversarial", kind=Kind.EVALUATE_ADVERSARIAL, command=command,
