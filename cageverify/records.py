@@ -754,7 +754,7 @@ def repair(evidence_dir: str | Path, result: RepairResult, *, spec: CageSpec, co
     return write_record(evidence_dir, id=f"EV-repair-{spec.name}", kind=Kind.REPAIR, command=command,
                         verdict=Verdict.PASS if ok else Verdict.FAIL,
                         title=f"The least intrusive continuous, monotone cage above {spec.name}",
-                        about={"spec": _spec_file(spec), **_code("analysis/repair.py", "rules.py", "spec.py",
+                        about={"spec": _spec_file(spec), **_code("analysis/repair", "rules.py", "spec.py",
                                                                  "prover")},
                         artefacts=[] if result.path is None else [result.path],
                         figures=figures, checks=checks, budgets=budgets, reproducible=reproducible)
