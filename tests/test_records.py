@@ -37,7 +37,7 @@ def root(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
     (tmp_path / "specs").mkdir()
     shutil.copy(REPO / "tests" / "specs" / "clean.toml", tmp_path / "specs" / "clean.toml")
     monkeypatch.chdir(tmp_path)
-    monkeypatch.setattr(records, "package_dir", lambda: tmp_path / "cageverify")
+    monkeypatch.setattr(records.common, "package_dir", lambda: tmp_path / "cageverify")
     return tmp_path
 
 
@@ -335,7 +335,7 @@ def test_episodes_to_95pct_agrees_with_the_results_page() -> None:
         rows: list[dict[str, Any]] = [{"charts/episode_return": r, "charts/env_steps": 0, "charts/wall_s": 0.0}
                                       for r in returns]
         theirs = _to95(rows)
-        assert records._to95(returns) == (None if theirs is None else theirs[0]), returns
+        assert records.runs._to95(returns) == (None if theirs is None else theirs[0]), returns
 
 
 # ------------------------------------------------------------------ campaigns

@@ -254,8 +254,8 @@ def _config_json(cfg: BmcConfig) -> dict[str, Any]:
 
 
 #: package parts the envelope's verdicts cannot depend on
-_NOT_ENVELOPE_CODE = ("cli.py", "cli/", "plot.py", "evidence.py", "evidence/", "records.py", "report/", "campaign/",
-                      "train/", "audit.py", "onnx_policy.py", "onnx_policy/")
+_NOT_ENVELOPE_CODE = ("cli.py", "cli/", "plot.py", "evidence.py", "evidence/", "records.py", "records/", "report/",
+                      "campaign/", "train/", "audit.py", "onnx_policy.py", "onnx_policy/")
 
 
 def envelope_digest(spec: CageSpec, grid: EnvelopeGrid, config: BmcConfig, params: VehicleParams) -> str:
