@@ -23,7 +23,6 @@ import csv
 import hashlib
 import io
 import json
-import tomllib
 from collections.abc import Callable, Sequence
 from dataclasses import asdict
 from importlib import resources
@@ -37,6 +36,7 @@ from cageverify import __version__
 from cageverify.audit import audit
 from cageverify.campaign import policies, shards
 from cageverify.errors import InputError
+from cageverify.io import loads_toml
 from cageverify.paper import PAPER_COLUMN_NAMES, PAPER_TABLE3, TABLE3_METRICS, paper_column
 from cageverify.sim.lead import NaturalisticLead
 from cageverify.sim.rollout import EpisodeSummary, rollout
@@ -93,8 +93,13 @@ def render_set(seeds: Sequence[int]) -> str:
 
 
 def load_set() -> list[dict[str, Any]]:
+    """The rows of the shipped set file, read with :func:`cageverify.io.loads_toml`."""
+    source = f"cageverify/campaigns/{SET_FILE}"
     text = resources.files("cageverify").joinpath("campaigns", SET_FILE).read_text(encoding="utf-8")
-    return list(tomllib.loads(text)["scenario"])
+    rows = loads_toml(text, source).get("scenario")
+    if not isinstance(rows, list):
+        raise ScenarioSetError(source, "scenario", "missing, or not an array of tables ([[scenario]])")
+    return list(rows)
 
 
 def set_sha256() -> str:

@@ -64,7 +64,7 @@ import torch
 from torch import nn
 
 from cageverify.errors import InputError
-from cageverify.io import atomic_write_text, safe_component
+from cageverify.io import atomic_write_text, load_json, safe_component
 from cageverify.sim.loop import RewardParams
 from cageverify.sim.vector import SimConfig, VectorFollowing
 from cageverify.spec import resolve as resolve_spec
@@ -515,7 +515,7 @@ def export_follower(actor: Actor, cfg: FollowerConfig, seed: int, spec_sha256: s
                         cage_penalty=cfg.cage_penalty, spec=cfg.spec)
     folder = export_policy(actor, shape, spec_sha256, out_dir)
     card_path = folder / "policy.json"
-    card = json.loads(card_path.read_text(encoding="utf-8"))
+    card = load_json(card_path)
     meta = run_config(cfg, seed)
     card["algorithm"] = ALGORITHM
     card["action"] = ("one value in [-1, 1]: positive gas pedal, negative brake pedal "
