@@ -156,6 +156,26 @@ def test_prove_refuses_a_spec_outside_the_root_changed_or_not_proved(root: Path,
     assert not (root / "evidence").exists()
 
 
+def test_code_roles_name_modules_by_where_they_lie(root: Path) -> None:
+    """A module cites its file, a package its folder, init_of a package's __init__.py alone, all
+    under package_dir (here the root's copy); a module outside the package is a bug, not a role."""
+    import json as stdlib_json
+
+    from cageverify import ops
+    from cageverify.errors import InternalError
+    from cageverify.prover import engine
+    from cageverify.records.common import code_roles
+
+    base = root / "cageverify"
+    assert code_roles(ops, prover, engine, init_of=[prover]) == {
+        "code.ops": base / "ops.py", "code.prover": base / "prover", "code.prover.engine": base / "prover" / "engine.py",
+        "code.prover.__init__": base / "prover" / "__init__.py"}
+    with pytest.raises(InternalError, match="init_of takes packages"):
+        code_roles(init_of=[ops])
+    with pytest.raises(InternalError, match="not part of the running cageverify package"):
+        code_roles(stdlib_json)
+
+
 def test_normalise_command_names_the_tool_not_where_it_is_installed() -> None:
     assert records.normalise_command([ARGV0, "prove"]) == ("cageverify", "prove")
     assert records.normalise_command(["/x/cageverify/cli.py", "rss"]) == ("cageverify", "rss")

@@ -95,6 +95,8 @@ def naturalistic(evidence_dir: str | Path, out_dir: str | Path, rows: Sequence[M
     """``EV-naturalistic`` (cages disabled) or ``EV-naturalistic-caged``: one check per
     policy (pass = no collision), the Table 3 metrics of each policy beside the
     paper's; pass iff no policy collided."""
+    from cageverify import rules, sim
+    from cageverify.campaign import naturalistic as naturalistic_code
     from cageverify.paper import PAPER_COLUMN_NAMES, TABLE3_METRICS
 
     out = Path(out_dir)
@@ -140,7 +142,7 @@ def naturalistic(evidence_dir: str | Path, out_dir: str | Path, rows: Sequence[M
     about: dict[str, str | Path] = {
         **_campaign_policies(out, [str(r["label"]) for r in rows]), "spec": spec_file(s),
         "scenarios": package_path("campaigns", "naturalistic.toml"),
-        **code_roles("sim", "campaign/naturalistic.py", *(("rules.py",) if cage_enabled else ()))}
+        **code_roles(sim, naturalistic_code, *((rules,) if cage_enabled else ()))}
     return write_record(evidence_dir, id="EV-naturalistic-caged" if cage_enabled else "EV-naturalistic",
                         kind=Kind.EVALUATE_NATURALISTIC, command=command,
                         verdict=Verdict.FAIL if figures["collisions"] else Verdict.PASS,
@@ -158,6 +160,10 @@ def adversarial(evidence_dir: str | Path, out_dir: str | Path, rows: Sequence[Ma
     """``EV-adversarial``: one check per policy and lead speed range (pass = no
     adversary made it collide); artefacts adversarial.{json,md} and the figures;
     pass iff no collision."""
+    from cageverify import rules, sim
+    from cageverify.campaign import adversarial as adversarial_code
+    from cageverify.train import a2c
+
     out = Path(out_dir)
     doc = read_result_json(out / "adversarial.json", "adversarial campaign result")
     if not isinstance(doc, dict) or not rows:
@@ -190,9 +196,9 @@ def adversarial(evidence_dir: str | Path, out_dir: str | Path, rows: Sequence[Ma
         captions[str(p)] = (f"Adversarial test, {group} models, lead speed range '{rng}': the minimum time "
                             "headway of every adversary training episode (mean and spread over adversaries).")
     about: dict[str, str | Path] = {**_campaign_policies(out, [str(r["label"]) for r in rows]),
-                                    **code_roles("sim", "campaign/adversarial", "train/a2c.py")}
+                                    **code_roles(sim, adversarial_code, a2c)}
     if caged:
-        about.update({"spec": spec_file(resolve_spec(config.get("spec"))), **code_roles("rules.py")})
+        about.update({"spec": spec_file(resolve_spec(config.get("spec"))), **code_roles(rules)})
     return write_record(evidence_dir, id="EV-adversarial", kind=Kind.EVALUATE_ADVERSARIAL, command=command,
                         verdict=Verdict.FAIL if figures["collisions"] else Verdict.PASS,
                         title=f"Adversarial test, cages {'enabled' if caged else 'disabled'}", about=about,
@@ -203,6 +209,9 @@ def ncap(evidence_dir: str | Path, out_dir: str | Path, doc: Mapping[str, Any], 
          spec: CageSpec | str | Path | None, command: Sequence[str]) -> Evidence:
     """``EV-ncap``: per policy a check with the cage on and one with it off (pass = no
     impact), a table of impacts; pass iff no impact with the cage on."""
+    from cageverify import rules, sim
+    from cageverify.campaign import ncap as ncap_code
+
     out = Path(out_dir)
     s = resolve_spec(spec)
     check_same_spec(s, (doc.get("spec") or {}).get("sha256"), out / "ncap.json")
@@ -232,7 +241,7 @@ def ncap(evidence_dir: str | Path, out_dir: str | Path, doc: Mapping[str, Any], 
                    "max impact speed on [km/h]"), tuple(table_rows))
     about: dict[str, str | Path] = {**_campaign_policies(out, list(pols)), "spec": spec_file(s),
                                     "scenarios": package_path("scenarios", "ncap"),
-                                    **code_roles("sim", "campaign/ncap.py", "rules.py")}
+                                    **code_roles(sim, ncap_code, rules)}
     return write_record(evidence_dir, id="EV-ncap", kind=Kind.EVALUATE_NCAP, command=command,
                         verdict=Verdict.FAIL if totals["cage_on"] else Verdict.PASS,
                         title="Euro NCAP AEB Car-to-Car Rear (CCRs, CCRm, CCRb), cage off and on", about=about,

@@ -7,15 +7,18 @@ from __future__ import annotations
 import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
+from types import ModuleType
 from typing import TYPE_CHECKING, Any
 
+import cageverify
 from cageverify import evidence as ev
-from cageverify.errors import InputError
+from cageverify.errors import InputError, InternalError
 from cageverify.evidence import Check, Evidence, Kind, Table, Verdict
 from cageverify.io import load_json
 
 if TYPE_CHECKING:
     from cageverify.spec import CageSpec
+
 
 class RecordError(InputError):
     """A record that cannot be made from what the command left (exit code 2)."""
@@ -59,12 +62,31 @@ def inside_root(path: str | Path, root: Path, what: str) -> Path:
     return full
 
 
-def code_roles(*rels: str) -> dict[str, Path]:
-    """``code.<name>`` -> a file or folder of the package (``prover`` -> code.prover,
-    ``sim/dynamics.py`` -> code.sim.dynamics)."""
+def code_roles(*modules: ModuleType, init_of: Sequence[ModuleType] = ()) -> dict[str, Path]:
+    """``code.<name>`` -> where each module lies in the package (under :func:`package_dir`):
+    a module's file (cageverify.sim.dynamics -> code.sim.dynamics, ``sim/dynamics.py``), a
+    package's folder (cageverify.prover -> code.prover, ``prover``), and for a package in
+    ``init_of`` its ``__init__.py`` alone (code.prover.__init__, ``prover/__init__.py``).
+
+    The code a record is about is named by module, never by a path string: a module that
+    moves takes its role along (a module that becomes a package cites its folder), and one
+    that is gone fails where it is imported, never leaving a record about nothing."""
+    running = Path(cageverify.__file__).resolve().parent
     base = package_dir()
     out: dict[str, Path] = {}
-    for rel in rels:
+    for m, whole in [*((m, True) for m in modules), *((m, False) for m in init_of)]:
+        package = hasattr(m, "__path__")
+        if not whole and not package:
+            raise InternalError(f"init_of takes packages, and {m.__name__} is a module")
+        if m.__file__ is None:
+            raise InternalError(f"module {m.__name__} has no file to fingerprint")
+        file = Path(m.__file__).resolve()
+        where = file.parent if whole and package else file
+        try:
+            rel = where.relative_to(running).as_posix()
+        except ValueError:
+            raise InternalError(f"module {m.__name__} ({where}) is not part of the running cageverify "
+                                f"package ({running})") from None
         name = rel.removesuffix(".py").replace("/", ".")
         out[f"code.{name}"] = base / rel
     return out

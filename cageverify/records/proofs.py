@@ -57,6 +57,9 @@ def prove(evidence_dir: str | Path, report: ProofReport, spec: CageSpec, *,
     """``EV-prove-<spec>``: one check per obligation (a refutation's detail is its
     counterexample); artefacts the ledger written (when ``ledger_dir``) and the
     spec's drawing ``proofs/<spec>/cages.png`` when there is one."""
+    from cageverify import ops, prover, rules
+    from cageverify import spec as spec_code
+
     if report.spec_sha256 != spec.sha256:
         raise RecordError(spec.source, "spec", "the proof report is about another spec "
                           f"(sha256 {report.spec_sha256[:12]}, not {spec.sha256[:12]})")
@@ -83,7 +86,7 @@ def prove(evidence_dir: str | Path, report: ProofReport, spec: CageSpec, *,
     return write_record(evidence_dir, id=f"EV-prove-{spec.name}", kind=Kind.PROVE, command=command,
                         verdict=Verdict.from_exit_code(report.exit_code),
                         title=f"z3 verdicts of the obligations of {spec.name}",
-                        about={"spec": spec_file(spec), **code_roles("rules.py", "spec.py", "ops.py", "prover")},
+                        about={"spec": spec_file(spec), **code_roles(rules, spec_code, ops, prover)},
                         figures=figures, checks=checks, artefacts=artefacts, captions=captions, budgets=budgets,
                         reproducible=reproducible)
 
@@ -92,13 +95,15 @@ def check_ledger(evidence_dir: str | Path, checks: Sequence[LedgerCheck], ledger
                  command: Sequence[str]) -> Evidence:
     """``EV-check-ledger-<folder>``: one check per re-decided query (pass = its hash
     matches and every solver agrees with the recorded verdict)."""
+    from cageverify import prover
+    from cageverify.prover import engine, ledger
+
     d = Path(ledger_dir)
     name = d.resolve().name
     out = [Check(c.id, Verdict.PASS if c.ok else Verdict.FAIL, "; ".join(c.problems)) for c in checks]
     ok = sum(c.ok for c in checks)
     verdict = Verdict.PASS if checks and ok == len(checks) else Verdict.FAIL
-    about: dict[str, str | Path] = {"ledger": d / "ledger.json", **code_roles("prover/__init__.py", "prover/ledger.py",
-                                                                         "prover/engine.py")}
+    about: dict[str, str | Path] = {"ledger": d / "ledger.json", **code_roles(ledger, engine, init_of=[prover])}
     if (d / "smtlib").is_dir():
         about["smtlib"] = d / "smtlib"
     return write_record(evidence_dir, id=f"EV-check-ledger-{name}", kind=Kind.CHECK_LEDGER, command=command,
@@ -111,6 +116,11 @@ def rss(evidence_dir: str | Path, sweep: RssSweep, *, spec: CageSpec | str | Pat
         command: Sequence[str], budgets: Mapping[str, object] | None = None, reproducible: bool = True) -> Evidence:
     """``EV-rss``: one check per friction value (a refutation's detail is the state
     closer than RSS's safe distance where the cage does not brake)."""
+    from cageverify import ops, rules
+    from cageverify import spec as spec_code
+    from cageverify.analysis import rss as rss_code
+    from cageverify.prover import engine
+
     s = resolve_spec(spec)
     check_same_spec(s, sweep.spec_sha256, s.source)
     checks = []
@@ -129,8 +139,7 @@ def rss(evidence_dir: str | Path, sweep: RssSweep, *, spec: CageSpec | str | Pat
     return write_record(evidence_dir, id="EV-rss", kind=Kind.RSS, command=command,
                         verdict=Verdict.from_exit_code(sweep.exit_code),
                         title=f"The {s.name} cages against RSS's minimum safe longitudinal distance",
-                        about={"spec": spec_file(s), **code_roles("analysis/rss.py", "rules.py", "ops.py", "spec.py",
-                                                              "prover/engine.py")},
+                        about={"spec": spec_file(s), **code_roles(rss_code, rules, ops, spec_code, engine)},
                         figures=figures, checks=checks, budgets=budgets, reproducible=reproducible)
 
 
@@ -144,6 +153,20 @@ def envelope(evidence_dir: str | Path, result_json_path: str | Path, summary: Ma
     other scalar figures; ``images`` PNG files (or a mapping file -> caption).
     Verdict: fail on a refuted cell, inconclusive on an unknown or an internal error,
     else pass (the prover's convention)."""
+    from cageverify import ops, rules
+    from cageverify.analysis import (
+        bmc,
+        certify,
+        enclosure,
+        interval,
+        paving,
+        query,
+        step_graph,
+        z3work,
+    )
+    from cageverify.analysis import envelope as envelope_code
+    from cageverify.sim import dynamics
+
     s = resolve_spec(spec)
     n: dict[str, int] = {}
     for key, aliases in (("proved", ()), ("refuted", ()), ("unknown", ()), ("error", ("errors",))):
@@ -175,12 +198,9 @@ def envelope(evidence_dir: str | Path, result_json_path: str | Path, summary: Ma
     return write_record(evidence_dir, id="EV-envelope", kind=Kind.ENVELOPE, command=command,
                         verdict=_verdict_of_counts(n["proved"], n["refuted"], n["unknown"], n["error"]),
                         title=f"Bounded model checking of the caged closed loop ({s.name})",
-                        about={"spec": spec_file(s), **code_roles("analysis/envelope.py", "analysis/bmc",
-                                                              "analysis/paving", "analysis/query.py",
-                                                              "analysis/step_graph.py", "analysis/interval.py",
-                                                              "analysis/enclosure.py", "analysis/certify.py",
-                                                              "analysis/z3work.py", "sim/dynamics.py", "rules.py",
-                                                              "ops.py")},
+                        about={"spec": spec_file(s), **code_roles(envelope_code, bmc, paving, query, step_graph,
+                                                                   interval, enclosure, certify, z3work, dynamics,
+                                                                   rules, ops)},
                         figures=figures, checks=checks, artefacts=artefacts, captions=captions, budgets=budgets,
                         reproducible=reproducible)
 
@@ -190,6 +210,10 @@ def repair(evidence_dir: str | Path, result: RepairResult, *, spec: CageSpec, co
     """``EV-repair-<spec name>``: one check per obligation of the repaired spec (pass =
     proved) and, with the RSS option, one per friction value; figures: the extra braking
     per cage. Verdict pass iff the repaired spec is proved in full (and RSS, if asked)."""
+    from cageverify import prover, rules
+    from cageverify import spec as spec_code
+    from cageverify.analysis import repair as repair_code
+
     checks = []
     if result.proof is not None:
         checks += [Check(r.id, _PROVER_VERDICT[r.verdict.value], _detail(r.counterexample, r.reason)
@@ -206,8 +230,7 @@ def repair(evidence_dir: str | Path, result: RepairResult, *, spec: CageSpec, co
     return write_record(evidence_dir, id=f"EV-repair-{spec.name}", kind=Kind.REPAIR, command=command,
                         verdict=Verdict.PASS if ok else Verdict.FAIL,
                         title=f"The least intrusive continuous, monotone cage above {spec.name}",
-                        about={"spec": spec_file(spec), **code_roles("analysis/repair", "rules.py", "spec.py",
-                                                                 "prover")},
+                        about={"spec": spec_file(spec), **code_roles(repair_code, rules, spec_code, prover)},
                         artefacts=[] if result.path is None else [result.path],
                         figures=figures, checks=checks, budgets=budgets, reproducible=reproducible)
 

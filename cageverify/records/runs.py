@@ -43,6 +43,8 @@ def audit(evidence_dir: str | Path, reports: Sequence[AuditReport], *, spec: Cag
     not, violations per check, collisions and interventions) is, for traces too large
     to keep in the repository: the report checks every listed trace that is present,
     and the traces need not be (a campaign regenerates them bit for bit)."""
+    from cageverify import audit as audit_code
+    from cageverify import ops, rules
     from cageverify.audit import CHECKS
 
     if not reports:
@@ -64,7 +66,7 @@ def audit(evidence_dir: str | Path, reports: Sequence[AuditReport], *, spec: Cag
     figures: dict[str, object] = {"traces": len(reports), "clean": clean, "rows": sum(r.rows for r in reports),
                                   "violations": sum(totals.values())}
     figures.update({f"violations.{k}": v for k, v in totals.items()})
-    about: dict[str, str | Path] = {**code_roles("audit.py", "rules.py", "ops.py")}
+    about: dict[str, str | Path] = {**code_roles(audit_code, rules, ops)}
     if spec is not None:
         about["spec"] = spec_file(spec)
     root = root_folder()
