@@ -6,7 +6,9 @@ child, from wait4).
 
 Prints one row per reader (cases, exit codes seen, slowest case, largest peak) and the
 totals; exit status 1 if any case exits other than 2, prints more than one line on
-stderr, prints a traceback, or outlives the deadline.
+stderr, prints a traceback, or outlives the deadline. The checkers of evidence
+(``recheck``, ``report check``) are the exception: a broken record is what they exist
+to find, so theirs must exit 1 naming the record (``corrupt``), never 0 or 2.
 """
 
 from __future__ import annotations
@@ -26,18 +28,18 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from tests.badinput import corruptions  # noqa: E402
-from tests.test_bad_input_matrix import READERS, TOML_CONTENT, _argv  # noqa: E402
+from tests.test_bad_input_matrix import EVIDENCE_READERS, READERS, TOML_CONTENT, _argv  # noqa: E402
 
 
 def _cli() -> str:
     return shutil.which("cageverify") or str(Path(sys.executable).with_name("cageverify"))
 
 
-def run(argv: list[str], cwd: Path, deadline: float) -> tuple[int, float, float, str]:
-    """(exit code or -9 on the deadline, seconds, peak RSS in MiB, stderr) of one process."""
+def run(argv: list[str], cwd: Path, deadline: float) -> tuple[int, float, float, str, str]:
+    """(exit code or -9 on the deadline, seconds, peak RSS in MiB, stderr, stdout) of one process."""
     t = time.perf_counter()
-    with tempfile.TemporaryFile() as errf:
-        p = subprocess.Popen([_cli(), *argv], cwd=cwd, stdout=subprocess.DEVNULL, stderr=errf,
+    with tempfile.TemporaryFile() as errf, tempfile.TemporaryFile() as outf:
+        p = subprocess.Popen([_cli(), *argv], cwd=cwd, stdout=outf, stderr=errf,
                              stdin=subprocess.DEVNULL, start_new_session=True)
         code, rss = None, 0.0
         while code is None:
@@ -54,8 +56,10 @@ def run(argv: list[str], cwd: Path, deadline: float) -> tuple[int, float, float,
             time.sleep(0.02)
         p.returncode = code  # reaped by wait4
         errf.seek(0)
+        outf.seek(0)
         err = errf.read().decode("utf-8", "replace")
-    return code, time.perf_counter() - t, rss, err
+        out = outf.read(1 << 20).decode("utf-8", "replace")
+    return code, time.perf_counter() - t, rss, err, out
 
 
 def main() -> int:
@@ -67,7 +71,8 @@ def main() -> int:
     with tempfile.TemporaryDirectory(prefix="cageverify-badinput-") as tmp:
         work = Path(tmp)
         jobs: list[tuple[str, str, list[str], Path]] = []
-        for r in READERS:
+        finding = {r.name for r in EVIDENCE_READERS}
+        for r in [*READERS, *EVIDENCE_READERS]:
             d = work / r.name.replace(" ", "_").replace("/", "_")
             out = d / "out"
             out.mkdir(parents=True)
@@ -81,10 +86,13 @@ def main() -> int:
             jobs.append(("prove SPEC (content)", cid, ["prove", str(p)], work))
         by: dict[str, list[tuple[str, int, float, float]]] = {}
         for name, cid, argv, cwd in jobs:
-            code, secs, rss, err = run(argv, cwd, args.deadline)
+            code, secs, rss, err, out = run(argv, cwd, args.deadline)
             lines = [ln for ln in err.splitlines() if ln.strip()]
             by.setdefault(name, []).append((cid, code, secs, rss))
-            if code != 2 or len(lines) != 1 or "Traceback" in err:
+            if name in finding:
+                if code != 1 or "corrupt" not in out + err or "Traceback" in out + err:
+                    bad.append(f"{name} / {cid}: exit {code} (a finding, 1, expected): {(out + err).strip()[:200]}")
+            elif code != 2 or len(lines) != 1 or "Traceback" in err:
                 bad.append(f"{name} / {cid}: exit {code}, {len(lines)} stderr lines: {err.strip()[:200]}")
             if secs > slowest[0]:
                 slowest = (secs, f"{name} / {cid}")
