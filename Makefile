@@ -37,6 +37,7 @@ mutation-fast: $(STAMP)
 	$(BIN)/python bench/mutation.py --fast
 
 bench: $(STAMP)
+	$(BIN)/python bench/bench_cli_startup.py
 	$(BIN)/python bench/bench_prove.py
 	$(BIN)/python bench/bench_arbitration.py
 	$(BIN)/python bench/bench_env.py

@@ -79,13 +79,15 @@ def package_dir() -> Path:
 
 def normalise_command(command: Sequence[str]) -> tuple[str, ...]:
     """The argv as recorded: the program is ``cageverify`` when it is the console
-    script or the module (``.../bin/cageverify``, ``.../cageverify/cli.py``)."""
+    script or the module (``.../bin/cageverify``, ``python -m cageverify.cli``:
+    ``.../cageverify/cli/__main__.py``; ``.../cageverify/cli.py`` before the CLI was a package)."""
     argv = [str(a) for a in command]
     if not argv:
         raise RecordError(None, "command", "empty command line")
     p = Path(argv[0])
     if p.name in ("cageverify", "cageverify.exe") or (
-            p.name in ("cli.py", "__main__.py") and p.parent.name == "cageverify"):
+            p.name in ("cli.py", "__main__.py") and p.parent.name == "cageverify") or (
+            p.name == "__main__.py" and p.parent.name == "cli" and p.parent.parent.name == "cageverify"):
         argv[0] = "cageverify"
     return tuple(argv)
 

@@ -27,7 +27,7 @@ from collections.abc import Callable
 from importlib import metadata
 from typing import Any
 
-_PRELOAD = ("cageverify.cli", "cageverify.report.cli", "numpy", "pyarrow.parquet", "z3", "numba", "torch",
+_PRELOAD = ("cageverify.cli", "cageverify.records", "numpy", "pyarrow.parquet", "z3", "numba", "torch",
             "torch._dynamo", "onnx", "onnxruntime", "matplotlib.pyplot", "reportlab.platypus", "cvxpy",
             "cageverify.sim.vector", "cageverify.train.export", "cageverify.train.trainer", "cageverify.train.a2c",
             "cageverify.campaign.naturalistic", "cageverify.campaign.adversarial", "cageverify.campaign.ncap",

@@ -40,6 +40,7 @@ def test_the_package_keeps_its_contracts(checkout: Path) -> None:
 
 @pytest.mark.parametrize(("module", "line", "says"), [
     ("spec.py", "import cageverify.cli", "layers"),  # a lower layer importing the CLI
+    ("report/builder.py", "from cageverify.cli import common", "layers"),  # the report below its CLI
     ("sim/rollout.py", "from cageverify.analysis import envelope", "layers"),
     ("ops.py", "import cageverify.spec", "layers"),  # two independent modules of one layer
     ("analysis/rss.py", "import cageverify.analysis.repair", "circle"),  # repair imports rss

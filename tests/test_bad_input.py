@@ -311,7 +311,7 @@ def test_cli_number_beyond_float64_is_an_input_error(tmp_path: Path) -> None:
 def test_cli_emoji_code_in_key_is_printed_verbatim(tmp_path: Path) -> None:
     """The error line names an unknown key exactly as written.
 
-    BUG: cli._fail prints with rich's emoji substitution on, so a key
+    BUG: the CLI printed its error line with rich's emoji substitution on, so a key
     ``":thumbs_up:"`` is reported as the 👍 character.
     """
     path = write_spec(tmp_path, spec_toml(extra_top='":thumbs_up:" = 1'))

@@ -14,7 +14,7 @@ import typer
 from typer.testing import CliRunner, Result
 
 from cageverify import evidence as ev
-from cageverify.report.cli import record, report_app
+from cageverify.cli.report import record, report_app
 
 EXTRA = {"allow_extra_args": True, "ignore_unknown_options": True}
 

@@ -278,10 +278,10 @@ def test_cvc5_budget_is_work_too(tmp_path: Path) -> None:
 
 
 def test_cli_defaults_match_the_engine() -> None:
-    """cli.py spells the defaults out (it imports z3 lazily); they must not drift."""
-    from cageverify import cli
+    """The CLI spells the defaults out (it imports z3 lazily); they must not drift."""
+    from cageverify.cli import common
 
-    assert (cli._RLIMIT, cli._GUARD_S) == (DEFAULT_RLIMIT, DEFAULT_GUARD_S)
+    assert (common.DEFAULT_RLIMIT, common.DEFAULT_GUARD_S) == (DEFAULT_RLIMIT, DEFAULT_GUARD_S)
     assert engine.DEFAULT_CVC5_RLIMIT == 1_000_000  # check-ledger's --cvc5-rlimit default
 
 

@@ -34,8 +34,8 @@ import typer
 from typer.testing import CliRunner, Result
 
 from cageverify import evidence as ev
+from cageverify.cli.report import record, report_app
 from cageverify.errors import InputError
-from cageverify.report.cli import record, report_app
 from cageverify.train.config import TrainConfig
 from cageverify.train.trainer import CHECKPOINT, Learner, main
 from tests.badinput import deadline

@@ -159,6 +159,7 @@ def test_prove_refuses_a_spec_outside_the_root_changed_or_not_proved(root: Path,
 def test_normalise_command_names_the_tool_not_where_it_is_installed() -> None:
     assert records.normalise_command([ARGV0, "prove"]) == ("cageverify", "prove")
     assert records.normalise_command(["/x/cageverify/cli.py", "rss"]) == ("cageverify", "rss")
+    assert records.normalise_command(["/x/cageverify/cli/__main__.py", "rss"]) == ("cageverify", "rss")
     assert records.normalise_command(["python", "-m", "pytest"]) == ("python", "-m", "pytest")
     assert records.normalise_command(["/x/cli.py", "a"]) == ("/x/cli.py", "a")
     with pytest.raises(InputError):

@@ -106,7 +106,7 @@ class Shard:
 
 
 #: package parts a campaign's numbers cannot depend on (they only render, prove or report)
-_NOT_CAMPAIGN_CODE = ("cli.py", "plot.py", "evidence.py", "report/", "analysis/", "prover/")
+_NOT_CAMPAIGN_CODE = ("cli/", "plot.py", "evidence.py", "report/", "analysis/", "prover/")
 
 
 def code_digest() -> str:

@@ -1,8 +1,9 @@
-"""`cageverify report ...` and `cageverify record`: the safety case on the command line.
+"""`cageverify report ...`, `recheck` and `record`: the safety case on the command line.
 
 Mounted by :mod:`cageverify.cli`::
 
     app.add_typer(report_app, name="report")
+    app.command("recheck")(recheck)
     app.command("record")(record)
 
 * ``report build``: check the case against the evidence and write the PDF;
@@ -23,8 +24,6 @@ an internal error of cageverify (a PDF that could not be made: one line, never a
 traceback).
 """
 
-from __future__ import annotations
-
 import json
 import math
 import os
@@ -36,12 +35,11 @@ from collections import Counter
 from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
-from typing import Annotated, Any, NoReturn
+from typing import Annotated, Any
 
 import typer
 
-from cageverify import evidence as ev
-from cageverify import records
+from cageverify.cli.common import exit_bad_input, exit_code, exit_internal_error
 from cageverify.errors import InputError
 from cageverify.io import load_json, printable
 
@@ -50,7 +48,7 @@ report_app = typer.Typer(no_args_is_help=False, add_completion=False, pretty_exc
                               "build the PDF, re-check the records.")
 
 CaseOpt = Annotated[Path, typer.Option("--case", help="The GSN argument (TOML).")]
-EvidenceOpt = Annotated[Path, typer.Option("--evidence", help="The folder of evidence records.")]
+EvidenceDirOpt = Annotated[Path, typer.Option("--evidence", help="The folder of evidence records.")]
 RootOpt = Annotated[Path, typer.Option("--root", help="The folder record paths are relative to (the checkout).")]
 StrictOpt = Annotated[bool, typer.Option("--strict", help="Fail (exit 1) unless every claim is supported.")]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print the result as JSON.")]
@@ -60,40 +58,23 @@ DEFAULT_EVIDENCE = Path("reports/evidence")
 DEFAULT_PDF = Path("reports/safety_case.pdf")
 
 
-def _printable(text: str) -> str:
-    """One line, whatever the input held: control characters are shown escaped."""
-    return printable(text)
-
-
-def _fail(e: InputError) -> NoReturn:
-    typer.echo(f"error: {_printable(e.line())}", err=True)
-    raise typer.Exit(2)
-
-
-def _internal(e: BaseException) -> NoReturn:
-    """cageverify's own failure (exit 3): one line naming it, never a traceback."""
-    text = " ".join(str(e).split())
-    if len(text) > 400:
-        text = f"{text[:400]}... ({len(text) - 400} more characters)"
-    typer.echo(f"error: internal error of cageverify: {_printable(text or type(e).__name__)}", err=True)
-    raise typer.Exit(3)
-
-
 #: a record's reason on one line of `report check`: longer ones are cut (--json and the PDF have them in full)
 LINE_CHARS = 300
 
 
-def _clip(text: str, limit: int = LINE_CHARS) -> str:
+def clip(text: str, limit: int = LINE_CHARS) -> str:
+    """``text`` cut to ``limit`` characters, saying how many more there were."""
     return text if len(text) <= limit else f"{text[:limit]}... ({len(text) - limit} more characters)"
 
 
-def _root_dir(root: Path) -> Path:
+def existing_root(root: Path) -> Path:
+    """``--root``, if it is a folder (else bad input, exit 2)."""
     if not root.is_dir():
-        _fail(InputError(root, "--root", "not a folder"))
+        exit_bad_input(InputError(root, "--root", "not a folder"))
     return root
 
 
-def _evidence_dir(evidence: Path) -> Path:
+def evidence_folder(evidence: Path) -> Path:
     """The evidence folder, if it is one and holds a record: a missing, empty or mistyped
     folder is bad input (exit 2), never "0 of 0 records hold"."""
     try:
@@ -106,8 +87,10 @@ def _evidence_dir(evidence: Path) -> Path:
     return evidence
 
 
-def _summary(res: Any) -> dict[str, Any]:
+def summarise(res: Any) -> dict[str, Any]:
     """What check and build print: the root claim, every record's state, the failures."""
+    from cageverify import evidence as ev
+
     a = res.assessment
     root_id = a.case.root
     prov = res.provenance
@@ -124,39 +107,41 @@ def _summary(res: Any) -> dict[str, Any]:
             "failures": list(res.failures)}
 
 
-def _print_summary(doc: dict[str, Any]) -> None:
+def print_summary(doc: dict[str, Any]) -> None:
+    """The summary as `report check` prints it: one record, note or failure a line."""
     counts = Counter(doc["evidence"].values())
     typer.echo(f"digest {doc['digest']}")
     typer.echo(f"issue date: {doc['issue_date'] or 'none'}"
                + (f" (commit {doc['commit'][:12]})" if doc["issue_date"] else ""))
     for p in doc["provenance_problems"]:
-        typer.echo(f"  provenance: {_printable(_clip(p))}")
+        typer.echo(f"  provenance: {printable(clip(p))}")
     typer.echo(f"root claim {doc['root']}: {doc['root_state']}")
     typer.echo("evidence: " + ", ".join(f"{n} {state}" for state, n in sorted(counts.items())))
     for r in doc["not_supported"]:
-        typer.echo(f"  {r['id']} {r['state']}: {_printable(_clip(r['reason']))}")
+        typer.echo(f"  {r['id']} {r['state']}: {printable(clip(r['reason']))}")
         if r["regenerate"]:
-            typer.echo(f"    regenerate with: {_printable(_clip(r['regenerate']))}")
+            typer.echo(f"    regenerate with: {printable(clip(r['regenerate']))}")
     for rid, notes in doc["notes"].items():
         for n in notes:
-            typer.echo(f"  {rid} note: {_printable(_clip(n))}")
+            typer.echo(f"  {rid} note: {printable(clip(n))}")
     typer.echo(f"failures: {len(doc['failures'])}" + (" (strict)" if doc["strict"] else ""))
     for f in doc["failures"]:
-        typer.echo(f"  {_printable(_clip(f))}")
+        typer.echo(f"  {printable(clip(f))}")
 
 
 @report_app.command("check")
-def check_cmd(case: CaseOpt = DEFAULT_CASE, evidence: EvidenceOpt = DEFAULT_EVIDENCE, root: RootOpt = Path("."),
-              strict: StrictOpt = False, json_out: JsonOpt = False,
-              ids: Annotated[list[str] | None, typer.Option("--id", help="Only these records decide the exit "
-                                                            "code: 1 unless each is supported (repeatable).")]
-              = None) -> None:
+def check_case(case: CaseOpt = DEFAULT_CASE, evidence: EvidenceDirOpt = DEFAULT_EVIDENCE, root: RootOpt = Path("."),
+               strict: StrictOpt = False, json_out: JsonOpt = False,
+               ids: Annotated[list[str] | None, typer.Option("--id", help="Only these records decide the exit "
+                                                             "code: 1 unless each is supported (repeatable).")]
+               = None) -> None:
     """Validate the argument and weigh it against the evidence, without rendering."""
+    from cageverify import evidence as ev
     from cageverify import report
 
-    root = _root_dir(root)
+    root = existing_root(root)
     try:
-        _evidence_dir(evidence)
+        evidence_folder(evidence)
         res = report.check(case, evidence, root, strict=strict)
         if ids:
             unknown = [i for i in ids if i not in res.evidence]
@@ -165,44 +150,44 @@ def check_cmd(case: CaseOpt = DEFAULT_CASE, evidence: EvidenceOpt = DEFAULT_EVID
                                  "catalogue nor in the folder)")
             res = replace(res, failures=tuple(f"{i} {res.evidence[i].state.value}: {res.evidence[i].reason()}"
                                               for i in ids if res.evidence[i].state is not ev.State.SUPPORTED))
-        doc = _summary(res)
+        doc = summarise(res)
     except InputError as e:
-        _fail(e)
+        exit_bad_input(e)
     except Exception as e:  # a bug of cageverify: exit 3, one line
-        _internal(e)
+        exit_internal_error(e)
     if json_out:
         typer.echo(json.dumps(doc, indent=2))
     else:
-        _print_summary(doc)
-    raise typer.Exit(0 if res.ok else 1)
+        print_summary(doc)
+    raise typer.Exit(exit_code([res.ok]))
 
 
 @report_app.command("build")
-def build_cmd(case: CaseOpt = DEFAULT_CASE, evidence: EvidenceOpt = DEFAULT_EVIDENCE, root: RootOpt = Path("."),
-              output: Annotated[Path, typer.Option("-o", "--output", help="The PDF to write.")] = DEFAULT_PDF,
-              strict: StrictOpt = False, json_out: JsonOpt = False) -> None:
+def build_case(case: CaseOpt = DEFAULT_CASE, evidence: EvidenceDirOpt = DEFAULT_EVIDENCE, root: RootOpt = Path("."),
+               output: Annotated[Path, typer.Option("-o", "--output", help="The PDF to write.")] = DEFAULT_PDF,
+               strict: StrictOpt = False, json_out: JsonOpt = False) -> None:
     """Check the case against the evidence and write the safety-case PDF."""
     from cageverify import report
 
     if output.suffix.lower() != ".pdf":
-        _fail(InputError(output, "--output", "must end in .pdf"))
-    root = _root_dir(root)
+        exit_bad_input(InputError(output, "--output", "must end in .pdf"))
+    root = existing_root(root)
     try:
-        _evidence_dir(evidence)
+        evidence_folder(evidence)
         res = report.build(case, evidence, output, root, strict=strict)
-        doc = {"pdf": str(res.path), "pages": res.pages, "figures": res.figures, **_summary(res)}
+        doc = {"pdf": str(res.path), "pages": res.pages, "figures": res.figures, **summarise(res)}
     except InputError as e:
-        _fail(e)
+        exit_bad_input(e)
     except OSError as e:
-        _fail(InputError(output, "--output", f"cannot write: {e.strerror or e}"))
+        exit_bad_input(InputError(output, "--output", f"cannot write: {e.strerror or e}"))
     except Exception as e:  # ReportError (ReportLab could not lay it out) or a bug: exit 3, one line
-        _internal(e)
+        exit_internal_error(e)
     if json_out:
         typer.echo(json.dumps(doc, indent=2))
     else:
         typer.echo(f"wrote {res.path}: {res.pages} pages, {res.figures} figures")
-        _print_summary(doc)
-    raise typer.Exit(0 if res.ok else 1)
+        print_summary(doc)
+    raise typer.Exit(exit_code([res.ok]))
 
 
 #: how long one record's re-run may take by default [s]; the slowest committed record
@@ -210,15 +195,16 @@ def build_cmd(case: CaseOpt = DEFAULT_CASE, evidence: EvidenceOpt = DEFAULT_EVID
 RECHECK_TIME_LIMIT_S = 3600.0
 
 
-def _recheck(evidence: Path, root: Path, ids: list[str] | None, time_limit_s: float
+def recheck_records(evidence: Path, root: Path, ids: list[str] | None, time_limit_s: float
              ) -> tuple[list[Any], set[str]]:
     """Check every chosen record's command first (one that cageverify does not run stops
     everything, before anything ran), then re-run them one by one; the outcomes, and the
     ids of the records the time limit cut short."""
+    from cageverify import evidence as ev
     from cageverify import report
     from cageverify.report import builder
 
-    d = _evidence_dir(evidence)
+    d = evidence_folder(evidence)
     recs, corrupt = builder.load_records(d)
     chosen = list(dict.fromkeys(ids)) if ids else sorted({*recs, *corrupt})
     unknown = [i for i in chosen if i not in recs and i not in corrupt]
@@ -249,13 +235,13 @@ def _recheck(evidence: Path, root: Path, ids: list[str] | None, time_limit_s: fl
 
 
 @report_app.command("recheck")
-def recheck_cmd(evidence: EvidenceOpt = DEFAULT_EVIDENCE, root: RootOpt = Path("."),
-                ids: Annotated[list[str] | None, typer.Option("--id", help="Re-check only this record "
-                                                              "(repeatable).")] = None,
-                time_limit: Annotated[float, typer.Option("--time-limit", metavar="S", help="Seconds one "
-                                                          "record's re-run may take; one cut short is not "
-                                                          "re-checked (exit 3).")] = RECHECK_TIME_LIMIT_S,
-                json_out: JsonOpt = False) -> None:
+def recheck(evidence: EvidenceDirOpt = DEFAULT_EVIDENCE, root: RootOpt = Path("."),
+            ids: Annotated[list[str] | None, typer.Option("--id", help="Re-check only this record "
+                                                          "(repeatable).")] = None,
+            time_limit: Annotated[float, typer.Option("--time-limit", metavar="S", help="Seconds one "
+                                                      "record's re-run may take; one cut short is not "
+                                                      "re-checked (exit 3).")] = RECHECK_TIME_LIMIT_S,
+            json_out: JsonOpt = False) -> None:
     """Re-run every record's recheck command; say which records no longer hold.
 
     A record may come from someone else, so only cageverify's own commands that write
@@ -267,15 +253,15 @@ def recheck_cmd(evidence: EvidenceOpt = DEFAULT_EVIDENCE, root: RootOpt = Path("
     runs in its own process group, killed whole at --time-limit. Exit 0 every record
     holds, 1 one no longer holds, 3 one was cut short (not re-checked), 2 bad input
     (a missing or empty evidence folder, an unknown --id, a refused command)."""
-    root = _root_dir(root)
+    root = existing_root(root)
     if not (math.isfinite(time_limit) and 0 < time_limit <= 1e7):
-        _fail(InputError(None, "--time-limit", f"must be a number of seconds in (0, 1e7], got {time_limit}"))
+        exit_bad_input(InputError(None, "--time-limit", f"must be a number of seconds in (0, 1e7], got {time_limit}"))
     try:
-        outcomes, cut = _recheck(evidence, root, ids, time_limit)
+        outcomes, cut = recheck_records(evidence, root, ids, time_limit)
     except InputError as e:
-        _fail(e)
+        exit_bad_input(e)
     except Exception as e:  # a bug of cageverify: exit 3, one line
-        _internal(e)
+        exit_internal_error(e)
     if json_out:
         typer.echo(json.dumps([{"id": o.id, "holds": o.holds, "rechecked": o.id not in cut,
                                 "returncode": o.returncode, "reasons": list(o.reasons), "notes": list(o.notes)}
@@ -285,17 +271,16 @@ def recheck_cmd(evidence: EvidenceOpt = DEFAULT_EVIDENCE, root: RootOpt = Path("
             if o.holds:
                 typer.echo(f"{o.id}: holds (exit {o.returncode})")
             elif o.id in cut:
-                typer.echo(f"{o.id}: NOT RE-CHECKED: {_printable('; '.join(o.reasons))}")
+                typer.echo(f"{o.id}: NOT RE-CHECKED: {printable('; '.join(o.reasons))}")
             else:
-                typer.echo(f"{o.id}: NO LONGER HOLDS: {_printable('; '.join(o.reasons))}")
+                typer.echo(f"{o.id}: NO LONGER HOLDS: {printable('; '.join(o.reasons))}")
             for n in o.notes:
-                typer.echo(f"  note: {_printable(n)}")
+                typer.echo(f"  note: {printable(n)}")
         bad = sum(not o.holds for o in outcomes)
         typer.echo(f"{len(outcomes) - bad} of {len(outcomes)} records hold"
                    + (f", {len(cut)} not re-checked (time limit {time_limit:g} s)" if cut else ""))
-    if any(not o.holds and o.id not in cut for o in outcomes):
-        raise typer.Exit(1)
-    raise typer.Exit(3 if cut else 0)
+    # a record that no longer holds outweighs one the time limit cut short (not re-checked)
+    raise typer.Exit(exit_code([*(o.holds for o in outcomes if o.id not in cut), *("inconclusive" for _ in cut)]))
 
 
 @report_app.callback(invoke_without_command=True)
@@ -310,14 +295,16 @@ def report_main(ctx: typer.Context,
     if ctx.invoked_subcommand is not None:
         return
     if check:
-        check_cmd(strict=strict)
-    build_cmd(output=output, strict=strict)
+        check_case(strict=strict)
+    build_case(output=output, strict=strict)
 
 
 # ------------------------------------------------------------------ record
 
 
-def _about(items: list[str], root: Path) -> dict[str, str]:
+def parse_about(items: list[str], root: Path) -> dict[str, str]:
+    from cageverify import records
+
     out: dict[str, str] = {}
     for item in items:
         role, sep, path = item.partition("=")
@@ -331,7 +318,7 @@ def _about(items: list[str], root: Path) -> dict[str, str]:
     return out
 
 
-def _program(argv: list[str]) -> list[str]:
+def resolve_program(argv: list[str]) -> list[str]:
     """``python`` is the interpreter running cageverify (the one the record's versions
     describe); ``cageverify`` the console script beside it."""
     args = list(argv)
@@ -343,7 +330,7 @@ def _program(argv: list[str]) -> list[str]:
     return args
 
 
-def _figures_file(path: Path) -> dict[str, object]:
+def read_figures(path: Path) -> dict[str, object]:
     if not os.path.lexists(path):
         raise InputError(path, "--figures", "the command did not write it")
     try:
@@ -369,12 +356,15 @@ def record(
                                                     "(repeatable).")] = None,
     artefacts: Annotated[list[Path] | None, typer.Option("--artefact", help="A file the command produces "
                                                          "(repeatable).")] = None,
-    evidence: EvidenceOpt = DEFAULT_EVIDENCE,
+    evidence: EvidenceDirOpt = DEFAULT_EVIDENCE,
     title: Annotated[str, typer.Option(help="A title for the record.")] = "",
     figures: Annotated[Path | None, typer.Option("--figures", help="A JSON object of figures the command "
                                                  "writes; recorded, and the file fingerprinted.")] = None,
 ) -> None:
     """Run CMD and record its outcome as evidence: exit 0 pass, 1 fail, anything else inconclusive."""
+    from cageverify import evidence as ev
+    from cageverify import records
+
     argv = [*(cmd or []), *ctx.args]
     root = Path.cwd()
     try:
@@ -383,9 +373,9 @@ def record(
         # id and kind are checked before the command runs, not after a long run
         ev.make(id=record_id, kind=kind, command=argv, verdict=ev.Verdict.PASS, root=root, packages=(),
                 code=ev.CodeVersion())
-        roles = _about(about or [], root)
+        roles = parse_about(about or [], root)
     except InputError as e:
-        _fail(e)
+        exit_bad_input(e)
     recorded = ["cageverify", "record", "--id", record_id, "--kind", kind]
     for item in about or []:
         recorded += ["--about", item]
@@ -399,22 +389,22 @@ def record(
     recorded += ["--", *argv]
     t0 = time.perf_counter()
     try:
-        rc = subprocess.run(_program(argv), check=False).returncode
+        rc = subprocess.run(resolve_program(argv), check=False).returncode
     except OSError as e:
-        _fail(InputError(argv[0], None, f"cannot run: {e.strerror or e}"))
+        exit_bad_input(InputError(argv[0], None, f"cannot run: {e.strerror or e}"))
     seconds = time.perf_counter() - t0
     verdict = ev.Verdict.from_exit_code(rc)
     try:
         figs: dict[str, object] = {"exit_code": rc, "seconds": round(seconds, 2)}
         arts: list[str | Path] = list(artefacts or [])
         if figures is not None:
-            figs.update(_figures_file(figures))
+            figs.update(read_figures(figures))
             arts.append(figures)
         rec = records.write_record(evidence, id=record_id, kind=ev.Kind(kind), command=recorded, verdict=verdict,
                             title=title or f"{' '.join(argv)}", about=roles, figures=figs, artefacts=arts)
     except InputError as e:
-        _fail(e)
+        exit_bad_input(e)
     except OSError as e:
-        _fail(InputError(evidence, "--evidence", f"cannot write the record: {e.strerror or e}"))
+        exit_bad_input(InputError(evidence, "--evidence", f"cannot write the record: {e.strerror or e}"))
     typer.echo(f"wrote {ev.record_path(evidence, rec.id)}: verdict {verdict.value} (exit {rc})", err=True)
-    raise typer.Exit({ev.Verdict.PASS: 0, ev.Verdict.FAIL: 1, ev.Verdict.INCONCLUSIVE: 3}[verdict])
+    raise typer.Exit(exit_code([verdict]))

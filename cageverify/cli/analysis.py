@@ -1,0 +1,248 @@
+"""`cageverify envelope`, `rss`, `repair` and `lipschitz`: the closed loop and the policies
+analysed (bounded model checking, RSS, the repaired cage, Lipschitz bounds)."""
+
+import json
+import sys
+from fractions import Fraction
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from cageverify.cli.common import (
+    DEFAULT_GUARD_S,
+    DEFAULT_RLIMIT,
+    EvidenceOpt,
+    GuardOpt,
+    JobsOpt,
+    RlimitOpt,
+    SpecArg,
+    ensure_output_dir,
+    exit_bad_input,
+    exit_code,
+    exit_unanswered,
+    note,
+    progress_bar,
+    refuse_non_finite,
+    write_evidence,
+)
+from cageverify.errors import InputError
+from cageverify.io import parse_fraction
+
+
+def envelope(
+    spec: SpecArg = None,
+    out_dir: Annotated[Path, typer.Option("--out", "-o", help="envelope.json, envelope.png and every "
+                                          "counterexample (scenario.toml + actions.npy).")] = Path("envelope"),
+    at: Annotated[str | None, typer.Option(help="One query instead of the grid: v=25,th=2,closing=0,mu=0.8,"
+                                           "decel=6 (a point; host speed [m/s], headway [s], closing speed "
+                                           "[m/s], friction, lead's maximum deceleration [m/s^2]); gap=3 [m] "
+                                           "instead of th= for a host at rest (v=0).")] = None,
+    horizon: Annotated[float, typer.Option(help="Horizon [s] (at 25 Hz).", min=0.04, max=3600.0,
+                                           callback=refuse_non_finite)] = 10.0,
+    z3_rlimit: Annotated[int | None, typer.Option("--z3-rlimit", help="z3 work budget per query, in resource "
+                                                  "units (default: 150000 for --at, 15000 per grid cell).",
+                                                  min=1)] = None,
+    paving_budget: Annotated[int | None, typer.Option("--paving-budget", help="Box-paving work budget per "
+                                                      "query, in work units: 1 per box mapped, 64 per pass (default: "
+                                                      "100000 for --at, 6000 per grid cell; 0: no paving).",
+                                                      min=0)] = None,
+    guard: Annotated[float | None, typer.Option("--guard", help="Outer wall-clock guard per query, in seconds (default: "
+                                                "none). A verdict it cuts short is unknown and flagged not "
+                                                "reproducible.", min=0.01, max=1e6,
+                                                callback=refuse_non_finite)] = None,
+    jobs: JobsOpt = 2,
+    cache: Annotated[bool, typer.Option("--cache/--no-cache", help="Reuse a cached grid result.")] = True,
+    standstill: Annotated[bool, typer.Option("--standstill/--no-standstill", help="After the grid, ask per friction "
+                                             "whether a host at rest can be driven into a lead at rest 2-3 m "
+                                             "ahead within 30 s.")] = True,
+    json_out: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
+    evidence: EvidenceOpt = None,
+) -> None:
+    """Policy-agnostic safety of the caged loop by bounded model checking: proved, refuted (replayed) or unknown."""
+    from dataclasses import replace
+
+    from cageverify import spec as specmod
+    from cageverify.analysis import bmc as bmcmod
+    from cageverify.analysis import envelope as envmod
+    from cageverify.prover.engine import Verdict
+
+    ensure_output_dir(out_dir, "--out")
+    steps = max(1, round(horizon * 25))  # the paper's 25 Hz
+    try:
+        cages = specmod.resolve(spec)
+        if at is not None:
+            keys = ("v", "gap", "closing", "mu", "decel") if "gap=" in at.replace(" ", "") else \
+                ("v", "th", "closing", "mu", "decel")
+            vals = parse_keyvals(at, "--at", keys)
+            d = bmcmod.BmcConfig()
+            cfg = replace(d, horizon_steps=steps, z3_rlimit=d.z3_rlimit if z3_rlimit is None else z3_rlimit,
+                          paving_budget=d.paving_budget if paving_budget is None else paving_budget, guard_s=guard)
+            v, cl = vals["v"], vals["closing"]
+            gap = vals["gap"] if "gap" in vals else v * vals["th"]
+            box = bmcmod.InitialBox.point(gap_m=gap, v_host_mps=v, v_lead_mps=v - cl)
+            res = bmcmod.bmc(cages, box, vals["mu"], lead=bmcmod.LeadBounds(a_min_mps2=-vals["decel"]),
+                             config=cfg, replay_dir=out_dir / "counterexample")
+            if json_out:
+                print(json.dumps(res.to_json(), indent=2))
+            else:
+                print(bmcmod.render_result(res))
+            verdicts = [res.verdict]
+        else:
+            base = envmod.ENVELOPE_CONFIG
+            cfg = replace(base, horizon_steps=steps, z3_rlimit=base.z3_rlimit if z3_rlimit is None else z3_rlimit,
+                          paving_budget=base.paving_budget if paving_budget is None else paving_budget,
+                          guard_s=guard)
+            with progress_bar("envelope cells", quiet=json_out) as progress:
+                result = envmod.run_envelope(cages, config=cfg, out_dir=out_dir, jobs=jobs, use_cache=cache,
+                                             progress=progress)
+            envmod.plot_envelope(result, out_dir / "envelope.png")
+            still = [] if not standstill else envmod.standstill(
+                cages, result.grid.friction, out_dir=out_dir, config=replace(bmcmod.BmcConfig(), guard_s=guard))
+            if json_out:
+                print(json.dumps(result.to_json() | {"standstill": still}, indent=2))
+            else:
+                print(envmod.render_summary(result), end="")
+                if still:
+                    print(envmod.render_standstill(still), end="")
+                note(f"wrote {out_dir}/envelope.json, envelope.png" + (", standstill.json" if still else ""),
+                     stderr=True)
+            verdicts = [c.verdict for c in result.cells] + [Verdict(r["verdict"]) for r in still]
+            if evidence:
+                from cageverify import records
+
+                counts = result.counts()
+                checks = [{"name": f"standstill at mu {float(Fraction(r['friction'])):g}", "verdict": r["verdict"],
+                           "detail": envmod.render_standstill([r]).splitlines()[1].strip()} for r in still]
+                write_evidence(records.envelope, evidence, out_dir / "envelope.json",
+                               {v.value: counts.get(v, 0) for v in Verdict} | {"cells": len(result.cells),
+                                                                                "checks": checks},
+                               spec=cages, command=sys.argv,
+                               images={str(out_dir / "envelope.png"): "the envelope: proved, refuted, unknown cells"},
+                               budgets={"per_cell": bmcmod.budget_json(cfg),
+                                        "standstill": bmcmod.budget_json(replace(bmcmod.BmcConfig(), guard_s=guard))},
+                               reproducible=all(c.reproducible for c in result.cells)
+                               and all(r.get("reproducible", True) for r in still))
+    except InputError as e:
+        exit_bad_input(e)
+    raise typer.Exit(exit_code(verdicts))
+
+
+def parse_keyvals(text: str, option: str, keys: tuple[str, ...]) -> dict[str, Fraction]:
+    """``k=v,k=v`` with exactly ``keys``, values exact decimals."""
+    out: dict[str, Fraction] = {}
+    for part in text.split(","):
+        k, sep, v = part.partition("=")
+        k = k.strip()
+        if not sep or k not in keys:
+            raise InputError(None, option, f"expected {','.join(f'{x}=...' for x in keys)}, got {part.strip()!r}")
+        out[k] = parse_fraction(v, None, f"{option} {k}")
+    missing = [k for k in keys if k not in out]
+    if missing:
+        raise InputError(None, option, f"missing {', '.join(missing)}")
+    return out
+
+
+def rss(
+    spec: SpecArg = None,
+    friction: Annotated[str, typer.Option(help="Friction values, comma-separated (default the paper's range "
+                                          "0.4, 0.5, ..., 1.0).")] = "0.4,0.5,0.6,0.7,0.8,0.9,1.0",
+    v_host_min: Annotated[float, typer.Option(help="Lowest host speed of the domain [m/s] (a stopped host has "
+                                              "TH = inf: see the README).", min=0, max=1000,
+                                              callback=refuse_non_finite)] = 0.0,
+    v_max: Annotated[float, typer.Option(help="Highest host and lead speed of the domain [m/s].", min=0,
+                                                           max=1000, callback=refuse_non_finite)] = 40.0,
+    json_out: Annotated[bool, typer.Option("--json", help="Print the checks as JSON.")] = False,
+    rlimit: RlimitOpt = DEFAULT_RLIMIT,
+    timeout: GuardOpt = DEFAULT_GUARD_S,
+    evidence: EvidenceOpt = None,
+) -> None:
+    """Prove or refute: wherever the cage leaves the policy alone, the gap is at least RSS's safe distance."""
+    from cageverify import spec as specmod
+    from cageverify.analysis import rss as rssmod
+
+    try:
+        cages = specmod.resolve(spec)
+        mus = [parse_fraction(m, None, "--friction") for m in friction.split(",") if m.strip()]
+        domain = rssmod.SpeedDomain(v_host_min_mps=Fraction(str(v_host_min)), v_host_max_mps=Fraction(str(v_max)),
+                                    v_lead_max_mps=Fraction(str(v_max)))
+        sweep = rssmod.cage_vs_rss_sweep(cages, mus, domain=domain, rlimit=rlimit, guard_s=timeout)
+    except InputError as e:
+        exit_bad_input(e)
+    except ValueError as e:
+        exit_bad_input(InputError(None, "--v-host-min", str(e)))
+    if evidence:
+        from cageverify import records
+
+        write_evidence(records.rss, evidence, sweep, spec=cages, command=sys.argv,
+                       budgets={"z3_rlimit": sweep.rlimit, "guard_s": timeout}, reproducible=sweep.reproducible)
+    if json_out:
+        print(json.dumps(sweep.to_json(), indent=2))
+    else:
+        print(rssmod.render(sweep), end="")
+    raise typer.Exit(exit_code((c.verdict for c in sweep.checks), undecided_outweighs_finding=True))
+
+
+def repair(
+    spec: SpecArg = None,
+    output: Annotated[Path | None, typer.Option("--out", "-o", help="Write the repaired spec (TOML) here.")] = None,
+    with_rss: Annotated[bool, typer.Option("--rss", help="Also require RSS's safe distance wherever the "
+                                           "repaired cage does not brake (paper's friction range).")] = False,
+    knot_step: Annotated[str, typer.Option(help="Knot spacing of the repaired cages [s] (a ramp is at least "
+                                           "this wide).")] = "1/20",
+    json_out: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
+    rlimit: RlimitOpt = DEFAULT_RLIMIT,
+    timeout: GuardOpt = DEFAULT_GUARD_S,
+    evidence: EvidenceOpt = None,
+) -> None:
+    """The least intrusive continuous, monotone cage that never brakes less (cvxpy), proved in full."""
+    from cageverify import spec as specmod
+    from cageverify.analysis import repair as repmod
+    from cageverify.analysis.rss import RssParams
+
+    if output is not None:
+        ensure_output_dir(output.parent, "--out")
+    ensure_output_dir(evidence, "--evidence")
+    try:
+        cages = specmod.resolve(spec)
+        req = repmod.RssRequirement(RssParams()) if with_rss else None
+        step = parse_fraction(knot_step, None, "--knot-step")
+        if not Fraction(1, 1000) <= step <= 3:  # finer knots than 1 ms only cost time; 3 s spans the TH range
+            raise InputError(None, "--knot-step", f"must be between 1/1000 and 3 s, got {knot_step.strip()}")
+        res = repmod.repair(cages, rss=req, knot_step=step, out=output, rlimit=rlimit, guard_s=timeout)
+    except InputError as e:
+        exit_bad_input(e)
+    except repmod.SolverError as e:
+        exit_unanswered(e)
+    if evidence:
+        from cageverify import records
+
+        write_evidence(records.repair, evidence, res, spec=cages, command=sys.argv,
+                       budgets={"z3_rlimit": rlimit, "guard_s": timeout},
+                       reproducible=res.proof is None or res.proof.reproducible)
+    if json_out:
+        print(json.dumps(res.to_json(), indent=2))
+    else:
+        print(repmod.render(res), end="")
+    raise typer.Exit(exit_code([res.proved_in_full]))
+
+
+def lipschitz(
+    policy: Annotated[list[Path], typer.Argument(help="Policy folders (e.g. training/runs/ddpg_sc/seed0/policy).")],
+    samples: Annotated[int, typer.Option(help="Observations sampled for the lower bound.", min=1)] = 10000,
+    seed: Annotated[int, typer.Option(help="Seed of the samples.")] = 0,
+    json_out: Annotated[bool, typer.Option("--json", help="Print the reports as JSON.")] = False,
+) -> None:
+    """Certified Lipschitz bounds (LipSDP) of trained actors' feed-forward parts, beside naive and sampled ones."""
+    from cageverify.analysis import lipschitz as lipmod
+
+    try:
+        reports = [lipmod.lipschitz_report(p, samples=samples, seed=seed) for p in policy]
+    except InputError as e:
+        exit_bad_input(e)
+    except lipmod.LipschitzSolverError as e:
+        exit_unanswered(e)
+    if json_out:
+        print(json.dumps(reports, indent=2))
+    else:
+        print(lipmod.render(reports), end="")
