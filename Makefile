@@ -6,7 +6,7 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: prove test lint typecheck pytest property fast mutation-fast bench ledger plot clean models evidence report check-traces
+.PHONY: prove test test-fast lint typecheck pytest property mutation-fast bench ledger plot clean models evidence report check-traces
 
 $(STAMP): pyproject.toml constraints.txt
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -29,6 +29,10 @@ pytest: $(STAMP)
 	$(BIN)/python -m pytest -n 2 --dist loadscope
 
 test: lint typecheck pytest mutation-fast
+
+# what is not marked slow: no system test (tests/system/), no long campaign or training run
+test-fast: $(STAMP)
+	$(BIN)/python -m pytest -n 2 --dist loadscope -m "not slow"
 
 property: $(STAMP)
 	$(BIN)/python -m pytest property_tests

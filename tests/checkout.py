@@ -1,5 +1,5 @@
 """A copy of the checkout as a fresh clone has it, for tests that run the tool on the repository
-itself (tests/test_readme_examples.py, the committed safety case in tests/test_report.py)."""
+itself (tests/system/test_readme_examples.py, the committed safety case in tests/test_report.py)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Runs `cageverify` command lines for tests/test_readme_examples.py, importing the heavy
+"""Runs `cageverify` command lines for tests/system/test_readme_examples.py, importing the heavy
 libraries once: a fork server (Linux), so that each example costs its own work and not
 another five seconds of importing torch, numba and matplotlib.
 

@@ -16,7 +16,6 @@ import signal
 import subprocess
 import sys
 import textwrap
-import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -199,64 +198,7 @@ def test_the_lock_is_reentrant_in_one_process_and_released_after(tmp_path: Path)
     assert probe.stdout.strip() == "ok", probe.stderr
 
 
-# ---------------------------------------------------------------- workers die with their parent
-
-
-def _children(pid: int) -> dict[int, str]:
-    """Live processes whose parent is ``pid``, with their command lines (from /proc)."""
-    out: dict[int, str] = {}
-    for d in Path("/proc").iterdir():
-        if not d.name.isdigit():
-            continue
-        try:
-            stat = (d / "stat").read_text()
-            cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
-        except OSError:
-            continue
-        fields = stat.rpartition(")")[2].split()
-        if int(fields[1]) == pid and fields[0] != "Z":
-            out[int(d.name)] = cmd
-    return out
-
-
-def _alive(pid: int) -> bool:
-    try:
-        state = Path(f"/proc/{pid}/stat").read_text().rpartition(")")[2].split()[0]
-    except OSError:
-        return False
-    return state != "Z"  # a zombie has exited; only its reaping is left
-
-
-@pytest.mark.slow
-@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads processes from /proc (Linux)")
-def test_workers_do_not_outlive_a_sigkilled_campaign(tmp_path: Path) -> None:
-    from tests.conftest import CLI
-
-    proc = subprocess.Popen([str(CLI), "evaluate", "naturalistic", "idm", "--episodes", "2", "--shard-size", "1",
-                             "-j", "2", "--no-traces", "-o", str(tmp_path / "out")],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    workers: list[int] = []
-    try:
-        deadline = time.monotonic() + 180
-        while time.monotonic() < deadline and proc.poll() is None:
-            workers = [p for p, cmd in _children(proc.pid).items() if "spawn_main" in cmd]
-            if len(workers) == 2:
-                break
-            time.sleep(0.1)
-        assert len(workers) == 2 and proc.poll() is None, "the campaign started its two workers"
-        os.kill(proc.pid, signal.SIGKILL)
-        proc.wait()
-        deadline = time.monotonic() + 20  # the kernel kills them at once; this only bounds the wait
-        while time.monotonic() < deadline and any(_alive(p) for p in workers):
-            time.sleep(0.1)
-        assert not [p for p in workers if _alive(p)], "workers outlived their SIGKILLed parent"
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-        for p in workers:  # on failure: leave no orphan of this test behind
-            if _alive(p):
-                os.kill(p, signal.SIGKILL)
+# (that workers die with their parent, even by SIGKILL, is a system test: tests/system/test_processes.py)
 
 
 # ---------------------------------------------------------------- campaign folders as a whole
