@@ -16,7 +16,7 @@ The convention (README.md, "Tests"):
 
 The files git tracks (and the untracked ones it does not ignore: what a commit would hold)
 are copied into a scratch folder per lane, as a fresh clone would have them; each lane runs
-whole README blocks in order, through tests/readme_runner.py (the installed console
+whole README blocks in order, through tests/system/readme_runner.py (the installed console
 script's entry point, importing the heavy libraries once). Two lanes run side by side.
 """
 

@@ -9,7 +9,7 @@ console script's entry point (``cageverify = cageverify.cli:main``) in a forked 
 its own process group, with stdout and stderr written to ``log``. Where ``os.fork`` does
 not exist the child is a fresh interpreter running the same entry point instead.
 
-Run as ``python tests/readme_runner.py``; the guard below keeps the spawned workers of a
+Run as ``python tests/system/readme_runner.py``; the guard below keeps the spawned workers of a
 campaign (multiprocessing's ``spawn`` imports this file as ``__mp_main__``) from serving.
 """
 
