@@ -6,7 +6,7 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: prove test lint typecheck pytest property fast mutation-fast bench ledger plot clean models evidence report check-traces
+.PHONY: prove test test-fast lint typecheck pytest property mutation-fast bench ledger plot clean models evidence report check-traces
 
 $(STAMP): pyproject.toml constraints.txt
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -30,6 +30,10 @@ pytest: $(STAMP)
 
 test: lint typecheck pytest mutation-fast
 
+# what is not marked slow: no system test (tests/system/), no long campaign or training run
+test-fast: $(STAMP)
+	$(BIN)/python -m pytest -n 2 --dist loadscope -m "not slow"
+
 property: $(STAMP)
 	$(BIN)/python -m pytest property_tests
 
@@ -37,6 +41,7 @@ mutation-fast: $(STAMP)
 	$(BIN)/python bench/mutation.py --fast
 
 bench: $(STAMP)
+	$(BIN)/python bench/bench_cli_startup.py
 	$(BIN)/python bench/bench_prove.py
 	$(BIN)/python bench/bench_arbitration.py
 	$(BIN)/python bench/bench_env.py

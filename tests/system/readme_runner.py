@@ -1,4 +1,4 @@
-"""Runs `cageverify` command lines for tests/test_readme_examples.py, importing the heavy
+"""Runs `cageverify` command lines for tests/system/test_readme_examples.py, importing the heavy
 libraries once: a fork server (Linux), so that each example costs its own work and not
 another five seconds of importing torch, numba and matplotlib.
 
@@ -9,7 +9,7 @@ console script's entry point (``cageverify = cageverify.cli:main``) in a forked 
 its own process group, with stdout and stderr written to ``log``. Where ``os.fork`` does
 not exist the child is a fresh interpreter running the same entry point instead.
 
-Run as ``python tests/readme_runner.py``; the guard below keeps the spawned workers of a
+Run as ``python tests/system/readme_runner.py``; the guard below keeps the spawned workers of a
 campaign (multiprocessing's ``spawn`` imports this file as ``__mp_main__``) from serving.
 """
 
@@ -27,7 +27,7 @@ from collections.abc import Callable
 from importlib import metadata
 from typing import Any
 
-_PRELOAD = ("cageverify.cli", "cageverify.report.cli", "numpy", "pyarrow.parquet", "z3", "numba", "torch",
+_PRELOAD = ("cageverify.cli", "cageverify.records", "numpy", "pyarrow.parquet", "z3", "numba", "torch",
             "torch._dynamo", "onnx", "onnxruntime", "matplotlib.pyplot", "reportlab.platypus", "cvxpy",
             "cageverify.sim.vector", "cageverify.train.export", "cageverify.train.trainer", "cageverify.train.a2c",
             "cageverify.campaign.naturalistic", "cageverify.campaign.adversarial", "cageverify.campaign.ncap",
