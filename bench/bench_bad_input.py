@@ -1,6 +1,6 @@
 """The bad-input matrix, as a user meets it: each reader x each corruption as its own
-``cageverify`` process, with its exit code, wall time and peak memory (ru_maxrss of the
-child, from wait4).
+``cageverify`` process, with its exit code, wall time and peak memory (the child's peak
+RSS as GNU time reports it).
 
     python bench/bench_bad_input.py [--deadline 120]
 
@@ -35,23 +35,31 @@ def _cli() -> str:
     return shutil.which("cageverify") or str(Path(sys.executable).with_name("cageverify"))
 
 
+#: GNU time reports the peak RSS of the process it starts. The case runs under it because Linux
+#: carries a process's high-water mark across fork and exec: a child forked straight from this
+#: script (which has imported the test tables, torch among them) would report this script's
+#: size, not its own.
+TIME = shutil.which("time") or "/usr/bin/time"
+
+
 def run(argv: list[str], cwd: Path, deadline: float) -> tuple[int, float, float, str, str]:
     """(exit code or -9 on the deadline, seconds, peak RSS in MiB, stderr, stdout) of one process."""
     t = time.perf_counter()
-    with tempfile.TemporaryFile() as errf, tempfile.TemporaryFile() as outf:
-        p = subprocess.Popen([_cli(), *argv], cwd=cwd, stdout=outf, stderr=errf,
+    with tempfile.TemporaryFile() as errf, tempfile.TemporaryFile() as outf, \
+            tempfile.NamedTemporaryFile("r", suffix=".rss") as rssf:
+        p = subprocess.Popen([TIME, "-f", "%M", "-o", rssf.name, _cli(), *argv], cwd=cwd, stdout=outf, stderr=errf,
                              stdin=subprocess.DEVNULL, start_new_session=True)
         code, rss = None, 0.0
         while code is None:
-            pid, status, usage = os.wait4(p.pid, os.WNOHANG)
+            pid, status, _ = os.wait4(p.pid, os.WNOHANG)
             if pid:
                 code = os.waitstatus_to_exitcode(status)
-                rss = usage.ru_maxrss / 1024
+                rss = _peak_mib(rssf.name)
                 break
             if time.perf_counter() - t > deadline:
                 os.killpg(p.pid, signal.SIGKILL)
-                _, status, usage = os.wait4(p.pid, 0)
-                code, rss = -9, usage.ru_maxrss / 1024
+                os.wait4(p.pid, 0)
+                code, rss = -9, _peak_mib(rssf.name)
                 break
             time.sleep(0.02)
         p.returncode = code  # reaped by wait4
@@ -60,6 +68,12 @@ def run(argv: list[str], cwd: Path, deadline: float) -> tuple[int, float, float,
         err = errf.read().decode("utf-8", "replace")
         out = outf.read(1 << 20).decode("utf-8", "replace")
     return code, time.perf_counter() - t, rss, err, out
+
+
+def _peak_mib(path: str) -> float:
+    """The peak RSS GNU time wrote (KiB, its last line), in MiB; 0 when it wrote none."""
+    lines = [ln for ln in Path(path).read_text().splitlines() if ln.strip()]
+    return int(lines[-1]) / 1024 if lines and lines[-1].strip().isdigit() else 0.0
 
 
 def main() -> int:
