@@ -385,10 +385,10 @@ def recover_set(directory: str | Path, pending_name: str) -> None:
         return
     names: Any = None
     marker = pending / SET_COMPLETE
-    if marker.is_file() and not marker.is_symlink():
+    if not marker.is_symlink():
         try:
-            names = json.loads(marker.read_text(encoding="utf-8"))
-        except (ValueError, OSError):
+            names = json.loads(read_text(marker, max_bytes=2**20))  # a list of names; anything else is not ours
+        except (InputError, ValueError):
             names = None
     if not (isinstance(names, list) and all(isinstance(n, str) and _NAME.fullmatch(n) and n != SET_COMPLETE
                                             for n in names)):

@@ -13,7 +13,7 @@ from pathlib import Path
 import pyarrow.parquet as pq
 import pytest
 
-from tests.badinput import DEADLINE_S, deadline
+from tests.badinput import DEADLINE_S
 from tests.conftest import REPO, run_cli, stderr_lines
 
 HUGE = "1e999999999"
@@ -45,8 +45,7 @@ CASES = [
 @pytest.mark.parametrize(("argv", "option"), [c[1:] for c in CASES], ids=[c[0] for c in CASES])
 def test_a_hostile_number_is_one_line_naming_its_option(argv: list[str], option: str, tmp_path: Path) -> None:
     t = time.perf_counter()
-    with deadline(DEADLINE_S):
-        proc = run_cli(*argv, cwd=tmp_path, timeout_s=DEADLINE_S)
+    proc = run_cli(*argv, cwd=tmp_path, timeout_s=DEADLINE_S)  # a hang is a TimeoutExpired
     lines = stderr_lines(proc)
     assert proc.returncode == 2, (proc.returncode, proc.stdout[-500:], proc.stderr[-1000:])
     assert len(lines) == 1 and option in lines[0], lines
@@ -69,8 +68,7 @@ def test_a_hostile_number_in_trace_metadata_is_one_line(literal: str, tmp_path: 
     pq.write_table(table.replace_schema_metadata({b"cageverify": edited.encode()}), bad)
     assert pq.read_metadata(bad).metadata[b"cageverify"].decode() == edited
     t = time.perf_counter()
-    with deadline(DEADLINE_S):
-        proc = run_cli("audit", bad, cwd=tmp_path, timeout_s=DEADLINE_S)
+    proc = run_cli("audit", bad, cwd=tmp_path, timeout_s=DEADLINE_S)
     lines = stderr_lines(proc)
     assert proc.returncode == 2, (proc.returncode, proc.stdout[-500:], proc.stderr[-1000:])
     assert len(lines) == 1 and "bad trace.parquet" in lines[0], lines
