@@ -1,8 +1,8 @@
 """Compiled kernels traced from the rules: the same function, one fused loop.
 
-The rules in :mod:`cageverify.rules` are evaluated once under :class:`TraceOps`,
-which records every operation into a small expression graph instead of
-computing. The graph is printed as a scalar Python loop and compiled with
+The rules in :mod:`cageverify.rules` are evaluated once under the graph recorder
+(:class:`cageverify.graph.GraphRecorder`), which records every operation into a
+small expression graph instead of computing. The graph is printed as a scalar Python loop and compiled with
 numba. So the compiled kernel is *generated from* the one rule implementation,
 not a second hand-written one; a differential test checks it against the numpy
 backend bit for bit.
@@ -26,113 +26,14 @@ import logging
 import os
 import sys
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
 from fractions import Fraction
 from pathlib import Path
 from typing import Any
 
+from cageverify.graph import GraphRecorder, Sym, live_nodes
 from cageverify.io import atomic_write_text
 
 log = logging.getLogger(__name__)
-
-
-@dataclass(frozen=True)
-class Sym:
-    """A traced value: the index of its node."""
-
-    node: int
-
-
-@dataclass(frozen=True)
-class Node:
-    op: str
-    args: tuple[int, ...] = ()
-    value: float | None = None  # for "const"
-    kind: str = "f"  # "f" float, "b" boolean
-
-
-class TraceOps:
-    """An :class:`~cageverify.ops.Ops` backend that records instead of computing.
-
-    Identical sub-expressions are shared (hash-consing), so the generated loop
-    computes each of them once.
-    """
-
-    name = "trace"
-
-    def __init__(self) -> None:
-        self.nodes: list[Node] = []
-        self._index: dict[Node, int] = {}
-        self.inputs: list[int] = []
-
-    def _add(self, node: Node) -> Sym:
-        idx = self._index.get(node)
-        if idx is None:
-            idx = len(self.nodes)
-            self.nodes.append(node)
-            self._index[node] = idx
-        return Sym(idx)
-
-    def input(self) -> Sym:
-        s = Sym(len(self.nodes))
-        self.nodes.append(Node("input", (), float(len(self.inputs))))
-        self.inputs.append(s.node)
-        return s
-
-    def const(self, x: Fraction) -> Sym:
-        return self._add(Node("const", (), float(x)))
-
-    def posinf(self) -> Sym:
-        return self._add(Node("const", (), float("inf")))
-
-    def _f(self, op: str, *args: Sym) -> Sym:
-        return self._add(Node(op, tuple(a.node for a in args)))
-
-    def _b(self, op: str, *args: Sym) -> Sym:
-        return self._add(Node(op, tuple(a.node for a in args), kind="b"))
-
-    def add(self, a: Sym, b: Sym) -> Sym:
-        return self._f("add", a, b)
-
-    def sub(self, a: Sym, b: Sym) -> Sym:
-        return self._f("sub", a, b)
-
-    def mul(self, a: Sym, b: Sym) -> Sym:
-        return self._f("mul", a, b)
-
-    def div(self, a: Sym, b: Sym) -> Sym:
-        return self._f("div", a, b)
-
-    def neg(self, a: Sym) -> Sym:
-        return self._f("neg", a)
-
-    def maximum(self, a: Sym, b: Sym) -> Sym:
-        return self._f("maximum", a, b)
-
-    def minimum(self, a: Sym, b: Sym) -> Sym:
-        return self._f("minimum", a, b)
-
-    def lt(self, a: Sym, b: Sym) -> Sym:
-        return self._b("lt", a, b)
-
-    def le(self, a: Sym, b: Sym) -> Sym:
-        return self._b("le", a, b)
-
-    def and_(self, a: Sym, b: Sym) -> Sym:
-        return self._b("and", a, b)
-
-    def or_(self, a: Sym, b: Sym) -> Sym:
-        return self._b("or", a, b)
-
-    def not_(self, a: Sym) -> Sym:
-        return self._b("not", a)
-
-    def where(self, c: Sym, a: Sym, b: Sym) -> Sym:
-        kind = self.nodes[a.node].kind
-        return self._add(Node("where", (c.node, a.node, b.node), kind=kind))
-
-    def is_finite(self, a: Sym) -> Sym:
-        return self._b("isfinite", a)
 
 
 _TEMPLATES = {
@@ -146,17 +47,17 @@ _TEMPLATES = {
     "minimum": "{0} if ({0} < {1} or {0} != {0}) else {1}",
     "lt": "{0} < {1}",
     "le": "{0} <= {1}",
-    "and": "{0} and {1}",
-    "or": "{0} or {1}",
-    "not": "not {0}",
+    "and_": "{0} and {1}",
+    "or_": "{0} or {1}",
+    "not_": "not {0}",
     "where": "{1} if {0} else {2}",
-    "isfinite": "math.isfinite({0})",
+    "is_finite": "math.isfinite({0})",
 }
 
 
-def generate_source(ops: TraceOps, outputs: Sequence[Sym], name: str = "kernel") -> str:
+def generate_source(ops: GraphRecorder, outputs: Sequence[Sym], name: str = "kernel") -> str:
     """A numba-compilable module: ``name(inputs..., outputs...)`` over 1-D arrays."""
-    live = _live(ops, outputs)
+    live = live_nodes(ops.nodes, [s.node for s in outputs]) | set(ops.inputs)
     n_in = len(ops.inputs)
     ins = [f"x{i}" for i in range(n_in)]
     outs = [f"y{i}" for i in range(len(outputs))]
@@ -176,7 +77,10 @@ def generate_source(ops: TraceOps, outputs: Sequence[Sym], name: str = "kernel")
             assert node.value is not None
             lines.append(f"        t{idx} = x{int(node.value)}[i]")
         elif node.op == "const":
-            lines.append(f"        t{idx} = {_literal(node.value)}")
+            assert isinstance(node.value, Fraction)
+            lines.append(f"        t{idx} = {_literal(float(node.value))}")
+        elif node.op == "posinf":
+            lines.append(f"        t{idx} = math.inf")
         else:
             args = [f"t{a}" for a in node.args]
             lines.append(f"        t{idx} = {_TEMPLATES[node.op].format(*args)}")
@@ -193,19 +97,6 @@ def _literal(v: float | None) -> str:
     if v == float("-inf"):
         return "-math.inf"
     return repr(v)  # repr round-trips a double exactly
-
-
-def _live(ops: TraceOps, outputs: Sequence[Sym]) -> set[int]:
-    live: set[int] = set()
-    stack = [s.node for s in outputs]
-    while stack:
-        i = stack.pop()
-        if i in live:
-            continue
-        live.add(i)
-        stack.extend(ops.nodes[i].args)
-    live.update(ops.inputs)
-    return live
 
 
 def cache_dir() -> Path:
@@ -246,9 +137,10 @@ def available() -> bool:
     return True
 
 
-def trace(fn: Callable[..., Sequence[Any]], n_inputs: int) -> tuple[TraceOps, list[Sym]]:
-    """Run ``fn(ops, *inputs)`` under tracing; it returns the output symbols."""
-    ops = TraceOps()
+def trace(fn: Callable[..., Sequence[Any]], n_inputs: int) -> tuple[GraphRecorder, list[Sym]]:
+    """Run ``fn(ops, *inputs)`` under the recorder, every operation as written (no
+    folding: the kernel keeps float semantics); it returns the output symbols."""
+    ops = GraphRecorder(exact=False)
     inputs = [ops.input() for _ in range(n_inputs)]
     outputs = list(fn(ops, *inputs))
     return ops, outputs

@@ -19,12 +19,6 @@ from cageverify.analysis.interval import (
     Interval,
     decide_comparison,
     fsum_up,
-    iv_add,
-    iv_div,
-    iv_mul,
-    iv_neg,
-    iv_scale,
-    iv_square,
     meet,
     round_down,
     round_up,
@@ -109,15 +103,15 @@ def _interval_apply(n: StepNode, v: Sequence[Any]) -> Any:
     if op == "const":
         return bool(n.value) if n.kind == "b" else Interval.of(n.value)  # type: ignore[arg-type]
     if op == "add":
-        return iv_add(v[0], v[1])
+        return v[0] + v[1]
     if op == "sub":
-        return iv_add(v[0], iv_neg(v[1]))
+        return v[0] - v[1]
     if op == "neg":
-        return iv_neg(v[0])
+        return -v[0]
     if op == "mul":
-        return iv_square(v[0]) if n.args[0] == n.args[1] else iv_mul(v[0], v[1])
+        return v[0].square() if n.args[0] == n.args[1] else v[0] * v[1]
     if op == "div":
-        return iv_div(v[0], v[1])
+        return v[0] / v[1]
     if op == "maximum":
         return Interval(max(v[0].lo, v[1].lo), max(v[0].hi, v[1].hi))
     if op == "minimum":
@@ -219,22 +213,22 @@ def _narrow(g: StepGraph, env: dict[int, Interval], base: Mapping[int, Any], i: 
 
     if op == "add":
         p, q = get(args[0]), get(args[1])
-        return push(args[0], iv_add(new, iv_neg(q))) and push(args[1], iv_add(new, iv_neg(p)))
+        return push(args[0], new - q) and push(args[1], new - p)
     if op == "sub":
         p, q = get(args[0]), get(args[1])
-        return push(args[0], iv_add(new, q)) and push(args[1], iv_add(p, iv_neg(new)))
+        return push(args[0], new + q) and push(args[1], p - new)
     if op == "neg":
-        return push(args[0], iv_neg(new))
+        return push(args[0], -new)
     if op == "mul":
         for k, o in ((0, 1), (1, 0)):
             c = g.nodes[args[o]]
             if c.op == "const" and isinstance(c.value, Fraction) and c.value != 0:
-                return push(args[k], iv_scale(new, 1 / c.value))
+                return push(args[k], new.scale(1 / c.value))
         return True
     if op == "div":
         c = g.nodes[args[1]]
         if c.op == "const" and isinstance(c.value, Fraction) and c.value != 0:
-            return push(args[0], iv_scale(new, c.value))
+            return push(args[0], new.scale(c.value))
         return True
     if op in ("maximum", "minimum"):
         p, q = get(args[0]), get(args[1])
@@ -406,10 +400,10 @@ def affine_eval(graph: StepGraph, inputs: Sequence[Interval]) -> dict[int, Any]:
             assert isinstance(den, Fraction)
             aff[i] = a[0].scale(1 / den)
         elif op == "mul":
-            fresh(i, iv_square(xs[0]) if args[0] == args[1] else iv_mul(xs[0], xs[1]))
+            fresh(i, xs[0].square() if args[0] == args[1] else xs[0] * xs[1])
             continue
         elif op == "div":
-            fresh(i, iv_div(xs[0], xs[1]))
+            fresh(i, xs[0] / xs[1])
             continue
         elif op in ("maximum", "minimum"):
             big = op == "maximum"

@@ -20,156 +20,15 @@ import z3
 from cageverify.analysis.query import LOOP_OUTPUT_KEYS, STATE
 from cageverify.analysis.z3work import BudgetedSolver, z3_rational
 from cageverify.errors import InternalError
-from cageverify.ops import ExactOps, Z3Ops
+from cageverify.graph import GraphNode, GraphRecorder, live_nodes
+from cageverify.ops import Z3Ops
 from cageverify.sim.dynamics import VehicleParams
 from cageverify.sim.lead import LeadParams
 from cageverify.sim.loop import RewardParams, closed_loop
 from cageverify.spec import CageSpec
 
-
-@dataclass(frozen=True)
-class StepNode:
-    op: str
-    args: tuple[int, ...] = ()
-    value: Fraction | bool | None = None
-    kind: str = "r"  # "r" real, "b" boolean
-
-
-class _Tracer:
-    """An Ops backend that records the closed-loop step as a graph, exactly.
-
-    Constants stay rationals; operations on constants are folded with the
-    exact semantics of :class:`~cageverify.ops.ExactOps`, so the constant
-    ``cage_on``/``emergency``/friction inputs select their branches here.
-    """
-
-    name = "bmc-trace"
-
-    def __init__(self) -> None:
-        self.nodes: list[StepNode] = []
-        self._index: dict[StepNode, int] = {}
-        self._exact = ExactOps()
-
-    def _add(self, node: StepNode) -> int:
-        idx = self._index.get(node)
-        if idx is None:
-            idx = len(self.nodes)
-            self.nodes.append(node)
-            self._index[node] = idx
-        return idx
-
-    def input(self, k: int) -> int:
-        return self._add(StepNode("input", (), Fraction(k)))
-
-    def _c(self, i: int) -> Fraction | bool | None:
-        n = self.nodes[i]
-        return n.value if n.op == "const" else None
-
-    def const(self, x: Fraction) -> int:
-        return self._add(StepNode("const", (), Fraction(x)))
-
-    def _bconst(self, x: bool) -> int:
-        return self._add(StepNode("const", (), bool(x), "b"))
-
-    def posinf(self) -> int:
-        return self._add(StepNode("posinf"))
-
-    def _fold(self, op: str, *args: int) -> Any:
-        vals = [self._c(a) for a in args]
-        if all(v is not None for v in vals) and all(self.nodes[a].op != "posinf" for a in args):
-            return getattr(self._exact, op)(*vals)
-        return None
-
-    def _real(self, op: str, *args: int) -> int:
-        v = self._fold(op, *args)
-        if v is not None:
-            return self.const(v)
-        return self._add(StepNode(op, args))
-
-    def _bool(self, op: str, *args: int) -> int:
-        v = self._fold(op, *args)
-        if v is not None:
-            return self._bconst(v)
-        return self._add(StepNode(op, args, kind="b"))
-
-    def add(self, a: int, b: int) -> int:
-        if self._c(b) == 0:
-            return a
-        if self._c(a) == 0:
-            return b
-        return self._real("add", a, b)
-
-    def sub(self, a: int, b: int) -> int:
-        if self._c(b) == 0:
-            return a
-        return self._real("sub", a, b)
-
-    def mul(self, a: int, b: int) -> int:
-        if self._c(a) == 1:
-            return b
-        if self._c(b) == 1:
-            return a
-        if (self._c(a) == 0 and self.nodes[b].op != "posinf") or (self._c(b) == 0 and self.nodes[a].op != "posinf"):
-            return self.const(Fraction(0))
-        return self._real("mul", a, b)
-
-    def div(self, a: int, b: int) -> int:
-        if self._c(b) == 0:
-            raise InternalError("the traced step divides by the constant 0")
-        if self._c(b) == 1:
-            return a
-        return self._real("div", a, b)
-
-    def neg(self, a: int) -> int:
-        return self._real("neg", a)
-
-    def maximum(self, a: int, b: int) -> int:
-        return a if a == b else self._real("maximum", a, b)
-
-    def minimum(self, a: int, b: int) -> int:
-        return a if a == b else self._real("minimum", a, b)
-
-    def lt(self, a: int, b: int) -> int:
-        return self._bool("lt", a, b)
-
-    def le(self, a: int, b: int) -> int:
-        return self._bool("le", a, b)
-
-    def and_(self, a: int, b: int) -> int:
-        ca, cb = self._c(a), self._c(b)
-        if ca is False or cb is False:
-            return self._bconst(False)
-        if ca is True:
-            return b
-        if cb is True:
-            return a
-        return self._bool("and_", a, b)
-
-    def or_(self, a: int, b: int) -> int:
-        ca, cb = self._c(a), self._c(b)
-        if ca is True or cb is True:
-            return self._bconst(True)
-        if ca is False:
-            return b
-        if cb is False:
-            return a
-        return self._bool("or_", a, b)
-
-    def not_(self, a: int) -> int:
-        return self._bool("not_", a)
-
-    def where(self, c: int, a: int, b: int) -> int:
-        cv = self._c(c)
-        if cv is True:
-            return a
-        if cv is False:
-            return b
-        if a == b:
-            return a
-        return self._add(StepNode("where", (c, a, b), kind=self.nodes[a].kind))
-
-    def is_finite(self, a: int) -> int:
-        return self._bconst(True)  # the encoded inputs are reals: the fault path never fires
+#: a node of the step graph: the recorder's node (rational constants, kind "r" or "b")
+StepNode = GraphNode
 
 
 @dataclass(frozen=True)
@@ -222,22 +81,14 @@ def clear_graph_cache() -> None:
 
 
 def _trace_step(spec: CageSpec, friction: Fraction, params: VehicleParams) -> StepGraph:
-    tr = _Tracer()
-    ins = [tr.input(i) for i in range(6)]
+    tr = GraphRecorder(exact=True)
+    ins = [tr.input() for _ in range(6)]
     gap, v, a, v_lead, action, a_lead = ins
     one = tr.const(Fraction(1))
     out = closed_loop(tr, spec, params, RewardParams(), gap, v, a, v_lead, action, a_lead,
                       one, tr.const(friction), one, lead=LeadParams())
     outputs = {k: int(out[LOOP_OUTPUT_KEYS[k]]) for k in STATE}
-    live: set[int] = set()
-    stack = list(outputs.values())
-    while stack:
-        i = stack.pop()
-        if i in live:
-            continue
-        live.add(i)
-        stack.extend(tr.nodes[i].args)
-    order = tuple(sorted(live))
+    order = tuple(sorted(live_nodes(tr.nodes, list(outputs.values()))))
     for i in order:
         if tr.nodes[i].op == "posinf":
             raise InternalError("+inf reaches the encoded state of the closed-loop step")

@@ -13,14 +13,17 @@ from typing import Any
 
 import numpy as np
 
-from cageverify.analysis.paving.arrays import (
+from cageverify.analysis.interval import (
+    ROUNDING_UNIT,
     Arr,
     Iv,
     Tri,
+    add_down,
+    add_up,
     const_bounds,
     const_boxes,
+    iv_div,
     iv_mul,
-    iv_recip,
     iv_square,
     next_down,
     next_up,
@@ -32,7 +35,6 @@ from cageverify.analysis.step_graph import StepGraph, dependents_of
 from cageverify.errors import InternalError
 
 _INF = math.inf
-_U = 2.0 ** -52  # bounds the relative rounding error of one float operation, with room
 _CASE_DEPTH = 0  # default case splits on undecided min/max atoms per linear combination (see _form_iv)
 
 
@@ -244,7 +246,7 @@ class BatchGraph:
                     sc = float(np.max(np.where(np.isnan(w), np.inf, w)))
                     if sc > score:
                         best, score = k, sc
-        err = (4 * f.nops + 4 * terms + 8) * _U * bound
+        err = (4 * f.nops + 4 * terms + 8) * ROUNDING_UNIT * bound
         lo = next_down(lo - err)
         hi = next_up(hi + err)
         lo = np.where(np.isnan(lo), -_INF, lo)
@@ -266,7 +268,7 @@ class BatchGraph:
         cl = np.where(use_max, np.maximum(l1, l2), np.minimum(l1, l2))
         ch = np.where(use_max, np.maximum(h1, h2), np.minimum(h1, h2))
         # only where the sign of the exact coefficient is certain
-        split = (vals[("sel", best)] == -1) & (np.abs(c_m) > (4 * f.nops + 8) * _U * a_m)
+        split = (vals[("sel", best)] == -1) & (np.abs(c_m) > (4 * f.nops + 8) * ROUNDING_UNIT * a_m)
         nlo = np.where(split, np.maximum(lo, cl), lo)
         nhi = np.where(split, np.minimum(hi, ch), hi)
         ok = nlo <= nhi  # both enclose the same value, so they overlap; keep the plain one if not
@@ -285,7 +287,7 @@ class BatchGraph:
         if op == "mul":
             return iv_square(vals[args[0]]) if args[0] == args[1] else iv_mul(vals[args[0]], vals[args[1]])
         if op == "div":
-            return iv_mul(vals[args[0]], iv_recip(vals[args[1]], args[1] in self.g.positive))
+            return iv_div(vals[args[0]], vals[args[1]], args[1] in self.g.positive)
         if op in ("maximum", "minimum"):
             (al, ah), (bl, bh) = vals[args[0]], vals[args[1]]
             b_le_a = self._cmp("le", args[1], args[0], vals, n) == 1
@@ -433,14 +435,14 @@ class BatchGraph:
 
         if op == "add":
             (pl, ph), (ql, qh) = get(args[0]), get(args[1])
-            push(args[0], next_down(nl - qh), next_up(nh - ql))
+            push(args[0], sub_down(nl, qh), sub_up(nh, ql))
             (pl, ph) = get(args[0])
-            push(args[1], next_down(nl - ph), next_up(nh - pl))
+            push(args[1], sub_down(nl, ph), sub_up(nh, pl))
         elif op == "sub":  # x = p - q
             (pl, ph), (ql, qh) = get(args[0]), get(args[1])
-            push(args[0], next_down(nl + ql), next_up(nh + qh))
+            push(args[0], add_down(nl, ql), add_up(nh, qh))
             (pl, ph) = get(args[0])
-            push(args[1], next_down(pl - nh), next_up(ph - nl))
+            push(args[1], sub_down(pl, nh), sub_up(ph, nl))
         elif op == "neg":
             push(args[0], -nh, -nl)
         elif op == "mul":

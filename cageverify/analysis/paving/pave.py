@@ -14,8 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from cageverify.analysis.interval import Interval
-from cageverify.analysis.paving.arrays import Arr
+from cageverify.analysis.interval import Arr, Interval
 from cageverify.analysis.paving.batch import batch_graph
 from cageverify.analysis.query import STATE, InitialBox
 from cageverify.analysis.step_graph import StepGraph
