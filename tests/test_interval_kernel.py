@@ -189,3 +189,13 @@ def test_signed_zeros_and_zero_factors() -> None:
     assert (float(lo[0]), float(hi[0])) == (-math.inf, math.inf)
     lo, hi = K.iv_recip(one((0.0, 2.0)), positive=True)
     assert float(hi[0]) == math.inf and float(lo[0]) <= 0.5
+
+
+def test_a_finite_sum_that_overflows_keeps_a_finite_bound() -> None:
+    """1e300 + max-float is finite as a real: the float sum overflows to +inf, so the lower
+    bound must step back to the largest float (both former implementations kept +inf)."""
+    lo = float(K.add_down(np.array([1e300]), np.array([BIG]))[0])
+    hi = float(K.add_up(np.array([-1e300]), np.array([-BIG]))[0])
+    assert lo == BIG and hi == -BIG
+    s = K.Interval(1e300, 1e300) + K.Interval(BIG, BIG)
+    assert s.lo == BIG and s.hi == math.inf

@@ -31,7 +31,7 @@ from cageverify.io import printable
 
 __all__ = ["app", "main"]
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
+app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False, rich_markup_mode=None,
                   help="Formal verification and analysis of rule-based virtual safety cages.")
 
 

@@ -24,7 +24,7 @@ from cageverify.errors import InputError
 if TYPE_CHECKING:
     from cageverify.campaign.policies import PolicyRef
 
-evaluate_app = typer.Typer(no_args_is_help=True, help="Test campaigns on any policy: naturalistic, adversarial, "
+evaluate_app = typer.Typer(no_args_is_help=True, rich_markup_mode=None, help="Test campaigns on any policy: naturalistic, adversarial, "
                            "Euro NCAP. Campaigns run in shards (local processes or Ray) and resume.")
 
 ShippedOpt = Annotated[bool, typer.Option("--shipped", help="Add the IDM, every shipped model "
@@ -99,8 +99,10 @@ def naturalistic(
         fresh=fresh, progress=progress))
     if evidence:
         from cageverify import records
+        from cageverify.campaign.results import NaturalisticResult
 
-        write_evidence(records.naturalistic, evidence, out_dir, rows, cage_enabled=cage, spec=spec, command=sys.argv)
+        write_evidence(lambda: records.naturalistic(evidence, NaturalisticResult.read(out_dir), cage_enabled=cage,
+                                                    spec=spec, command=sys.argv))
     if json_out:
         print((out_dir / "table.json").read_text(encoding="utf-8"), end="")
     else:
@@ -130,8 +132,9 @@ def ncap(
         address=address, fresh=fresh, progress=progress))
     if evidence:
         from cageverify import records
+        from cageverify.campaign.results import NcapResult
 
-        write_evidence(records.ncap, evidence, out_dir, doc, spec=spec, command=sys.argv)
+        write_evidence(lambda: records.ncap(evidence, NcapResult.read(out_dir), spec=spec, command=sys.argv))
     print((out_dir / ("ncap.json" if json_out else "ncap.md")).read_text(encoding="utf-8"), end="")
     # a finding when the cage-protected vehicle hits the target (the policy alone is reported, not judged)
     raise typer.Exit(exit_code(not r["impact"] for p in doc["policies"].values() for r in p.get("cage_on", [])))
@@ -171,8 +174,9 @@ def adversarial(
     rows = run_campaign(ctx, out_dir, json_out, run)
     if evidence:
         from cageverify import records
+        from cageverify.campaign.results import AdversarialResult
 
-        write_evidence(records.adversarial, evidence, out_dir, rows, command=sys.argv)
+        write_evidence(lambda: records.adversarial(evidence, AdversarialResult.read(out_dir), command=sys.argv))
     if json_out:
         print((out_dir / "adversarial.json").read_text(encoding="utf-8"), end="")
     else:

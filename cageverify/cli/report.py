@@ -43,7 +43,7 @@ from cageverify.cli.common import exit_bad_input, exit_code, exit_internal_error
 from cageverify.errors import InputError
 from cageverify.io import load_json, printable
 
-report_app = typer.Typer(no_args_is_help=False, add_completion=False, pretty_exceptions_enable=False,
+report_app = typer.Typer(no_args_is_help=False, add_completion=False, pretty_exceptions_enable=False, rich_markup_mode=None,
                          help="The safety case: weigh the GSN argument against the evidence records, "
                               "build the PDF, re-check the records.")
 

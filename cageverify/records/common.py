@@ -12,6 +12,7 @@ from typing import TYPE_CHECKING, Any
 
 import cageverify
 from cageverify import evidence as ev
+from cageverify.campaign.results import MAX_RESULT_BYTES  # the largest result or metrics file read
 from cageverify.errors import InputError, InternalError
 from cageverify.evidence import Check, Evidence, Kind, Table, Verdict
 from cageverify.io import load_json
@@ -180,8 +181,6 @@ def write_record(evidence_dir: str | Path, *, id: str, kind: Kind, command: Sequ
     return rec
 
 
-#: the largest campaign result or metrics file a record is made from [bytes]
-MAX_RESULT_BYTES = 256 * 2**20
 
 
 def read_result_json(path: Path, what: str) -> Any:
