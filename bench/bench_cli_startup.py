@@ -5,7 +5,9 @@ Prints the median wall time of each over N runs beside the baseline measured in 
 run, interleaved with them: `python -c "import typer"` (the interpreter and typer, which
 every command pays for). Each process runs this checkout's code (PYTHONPATH is set to it).
 `prove` exits 1 on the bundled spec (one obligation is refuted); any other exit code is
-reported and makes this script exit 1.
+reported and makes this script exit 1. `prove` is also split into the solving (the sum
+of its obligations' own seconds, from `prove --json`) and all the rest (start-up,
+imports, encoding, output): the solving is the work, the rest is what start-up costs.
 
     python bench/bench_cli_startup.py [--repeat 7]
 """
@@ -13,6 +15,7 @@ reported and makes this script exit 1.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import re
 import shutil
@@ -65,6 +68,16 @@ def import_time_s(env: dict[str, str]) -> float:
     return int(m.group(1)) / 1e6
 
 
+def prove_startup_s(env: dict[str, str]) -> tuple[float, float]:
+    """One `cageverify prove --json`: its wall time and the seconds its obligations' own
+    solving took (the sum of the report's per-obligation seconds) [s]."""
+    t = time.perf_counter()
+    out = subprocess.run([_cli(), "prove", "--json"], capture_output=True, text=True, env=env, cwd=ROOT,
+                         check=False).stdout
+    wall = time.perf_counter() - t
+    return wall, sum(float(r["seconds"]) for r in json.loads(out)["results"])
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=7, help="fresh processes per command (default 7)")
@@ -76,12 +89,17 @@ def main() -> None:
     walls: dict[str, list[float]] = {label: [] for label, _, _ in CASES}
     codes: dict[str, set[int]] = {label: set() for label, _, _ in CASES}
     imports = []
+    solving: list[float] = []
+    startup: list[float] = []
     for _ in range(args.repeat):  # interleaved: a load that comes and goes touches every command alike
         for label, argv, _ in CASES:
             wall, code = run(argv, env)
             walls[label].append(wall)
             codes[label].add(code)
         imports.append(import_time_s(env))
+        wall, solve = prove_startup_s(env)
+        solving.append(solve)
+        startup.append(wall - solve)
     base = statistics.median(walls[CASES[0][0]])
     print(f"cageverify startup, median of {args.repeat} fresh processes ({sys.executable}, {os.cpu_count()} CPUs)")
     print(f"{'command':40s} {'median [s]':>10s} {'/ baseline':>10s} {'exit':>6s}")
@@ -93,6 +111,8 @@ def main() -> None:
         print(f"{label:40s} {m:10.3f} {m / base:9.2f}x {seen:>6s}"
               + ("" if codes[label] == {expected} else f"  (expected exit {expected})"))
     print(f"{'import cageverify.cli (-X importtime)':40s} {statistics.median(imports):10.3f}")
+    print(f"{'cageverify prove: the solving (--json)':40s} {statistics.median(solving):10.3f}")
+    print(f"{'cageverify prove: all but the solving':40s} {statistics.median(startup):10.3f}")
     sys.exit(1 if bad else 0)
 
 
