@@ -11,19 +11,19 @@ from typing import Any
 
 import pytest
 
-from cageverify.campaign.results import AdversarialResult, NaturalisticResult, NcapResult
+from cageverify.campaign.results import AdversarialCampaign, NaturalisticCampaign, NcapCampaign
 from cageverify.errors import InputError
 
 REPO = Path(__file__).resolve().parents[1]
 
 
 def test_the_committed_campaigns_read_as_typed_results() -> None:
-    nat = NaturalisticResult.read(REPO / "campaigns" / "sc-nat-caged")
+    nat = NaturalisticCampaign.read(REPO / "campaigns" / "sc-nat-caged")
     assert [p.label for p in nat.policies] == ["ddpg_sc/seed0"] and nat.policies[0].cage_enabled
     assert nat.policies[0].collisions == 0 and nat.policies[0].audit_traces == 120
-    adv = AdversarialResult.read(REPO / "campaigns" / "sc-adv")
+    adv = AdversarialCampaign.read(REPO / "campaigns" / "sc-adv")
     assert adv.rows and all(len(r.collisions) == r.adversaries for r in adv.rows)
-    ncap = NcapResult.read(REPO / "campaigns" / "sc-ncap")
+    ncap = NcapCampaign.read(REPO / "campaigns" / "sc-ncap")
     assert set(ncap.policies["ddpg_sc/seed0"]) == {"cage_on", "cage_off"}
 
 
@@ -44,7 +44,7 @@ def test_a_malformed_naturalistic_table_names_the_field(edit, field) -> None:  #
     doc = copy.deepcopy(_doc("sc-nat-caged/table.json"))
     edit(doc)
     with pytest.raises(InputError) as e:
-        NaturalisticResult.of(doc, "campaigns/x/table.json")
+        NaturalisticCampaign.of(doc, "campaigns/x/table.json")
     assert e.value.source == "campaigns/x/table.json" and e.value.field == field
 
 
@@ -59,7 +59,7 @@ def test_a_malformed_adversarial_result_names_the_field(edit, field) -> None:  #
     doc = copy.deepcopy(_doc("sc-adv/adversarial.json"))
     edit(doc)
     with pytest.raises(InputError) as e:
-        AdversarialResult.of(doc, "adv.json")
+        AdversarialCampaign.of(doc, "adv.json")
     assert e.value.field == field
 
 
@@ -74,16 +74,16 @@ def test_a_malformed_ncap_result_names_the_field(edit, field) -> None:  # type: 
     doc = copy.deepcopy(_doc("sc-ncap/ncap.json"))
     edit(doc)
     with pytest.raises(InputError) as e:
-        NcapResult.of(doc, "ncap.json")
+        NcapCampaign.of(doc, "ncap.json")
     assert e.value.field == field
 
 
 def test_a_missing_or_unreadable_document_is_bad_input(tmp_path: Path) -> None:
     with pytest.raises(InputError, match="no such file: not a naturalistic campaign table"):
-        NaturalisticResult.read(tmp_path)
+        NaturalisticCampaign.read(tmp_path)
     (tmp_path / "ncap.json").write_text("[1, 2]")
     with pytest.raises(InputError, match="the document must be an object"):
-        NcapResult.read(tmp_path)
+        NcapCampaign.read(tmp_path)
     (tmp_path / "adversarial.json").write_text("{nope")
     with pytest.raises(InputError, match="not a readable adversarial campaign result"):
-        AdversarialResult.read(tmp_path)
+        AdversarialCampaign.read(tmp_path)

@@ -129,7 +129,7 @@ def test_a_batch_is_its_boxes_one_by_one(data) -> None:
         for j, (pa, pb) in enumerate(pairs):
             sl, sh = op(one(pa), one(pb))
             assert (lo[j], hi[j]) == (sl[0], sh[0])
-    for j, (pa, pb) in enumerate(pairs):  # the scalar Interval is the same kernel
+    for pa, pb in pairs:  # the scalar Interval is the same kernel
         ia, ib = K.Interval(*pa), K.Interval(*pb)
         for got, op in ((ia + ib, K.iv_add), (ia - ib, K.iv_sub), (ia * ib, K.iv_mul), (ia / ib, K.iv_div)):
             assert got == K.Interval.of_batch(op(one(pa), one(pb)))

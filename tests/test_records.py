@@ -21,7 +21,7 @@ from cageverify import prover, records, report
 from cageverify import spec as specmod
 from cageverify.audit import CHECKS, AuditReport, Violation
 from cageverify.audit import audit as run_audit
-from cageverify.campaign.results import AdversarialResult, NaturalisticResult, NcapResult
+from cageverify.campaign.results import AdversarialCampaign, NaturalisticCampaign, NcapCampaign
 from cageverify.errors import InputError
 from cageverify.evidence import Kind, State, Verdict
 from cageverify.spec import CageSpec
@@ -370,7 +370,7 @@ def test_a_tiny_naturalistic_campaign_is_recorded_and_supports_its_claim(root: P
     out = root / "campaigns" / "nat"
     rows = naturalistic.evaluate([policies.parse("idm")], spec, out, episodes=1, shard_size=1)
     argv = ["cageverify", "evaluate", "naturalistic", "idm", "-o", "campaigns/nat", "--episodes", "1"]
-    rec = records.naturalistic(root / "evidence", NaturalisticResult.read(out), cage_enabled=False, spec=spec, command=argv)
+    rec = records.naturalistic(root / "evidence", NaturalisticCampaign.read(out), cage_enabled=False, spec=spec, command=argv)
     reload(root, rec, root / "evidence")
     assert rec.id == "EV-naturalistic" and rec.kind is Kind.EVALUATE_NATURALISTIC
     collided = rows[0]["metrics"]["collisions"]
@@ -392,9 +392,9 @@ def test_a_tiny_naturalistic_campaign_is_recorded_and_supports_its_claim(root: P
     res = report.check(write_case(root, {"EV-naturalistic": "evaluate.naturalistic"}), root / "evidence", root)
     assert res.statuses["Sn0"].state.value == ("failed" if collided else "supported")
     with pytest.raises(InputError, match="cages disabled, not as recorded"):
-        records.naturalistic(root / "evidence", NaturalisticResult.read(out), cage_enabled=True, spec=spec, command=argv)
+        records.naturalistic(root / "evidence", NaturalisticCampaign.read(out), cage_enabled=True, spec=spec, command=argv)
     with pytest.raises(InputError, match="about a spec"):
-        records.naturalistic(root / "evidence", NaturalisticResult.read(out), cage_enabled=False,
+        records.naturalistic(root / "evidence", NaturalisticCampaign.read(out), cage_enabled=False,
                              spec=specmod.load("specs/clean.toml"), command=argv)
 
 
@@ -405,7 +405,7 @@ def test_a_caged_naturalistic_campaign_has_its_own_id_and_the_intervention_rate(
     out = root / "campaigns" / "nat-caged"
     rows = naturalistic.evaluate([policies.parse("idm")], spec, out, cage_enabled=True, episodes=1,
                                  shard_size=1, traces=False)
-    rec = records.naturalistic(root / "evidence", NaturalisticResult.read(out), cage_enabled=True, spec=None,
+    rec = records.naturalistic(root / "evidence", NaturalisticCampaign.read(out), cage_enabled=True, spec=None,
                                command=["cageverify", "evaluate", "naturalistic", "idm", "--cage"])
     assert rec.id == "EV-naturalistic-caged" and rec.title == "Naturalistic test, cages enabled"
     assert rec.figures["interventions"] == rows[0]["interventions"]
@@ -422,7 +422,7 @@ def test_an_adversarial_campaign_records_the_policy_weights_and_figures(root: Pa
     out = root / "campaigns" / "adv"
     rows = adversarial.evaluate([policies.parse("pol/ddpg_sc/seed0/policy")], out, speed_ranges=["low"],
                                 adversaries=1, episodes=2, config={"episode_steps": 100, "num_envs": 1})
-    rec = records.adversarial(root / "evidence", AdversarialResult.read(out),
+    rec = records.adversarial(root / "evidence", AdversarialCampaign.read(out),
                               command=["cageverify", "evaluate", "adversarial", "pol/ddpg_sc/seed0/policy"])
     reload(root, rec, root / "evidence")
     assert rec.id == "EV-adversarial" and rec.kind is Kind.EVALUATE_ADVERSARIAL
@@ -440,11 +440,11 @@ def test_an_adversarial_campaign_records_the_policy_weights_and_figures(root: Pa
     st = ev.status(rec, root)
     assert st.state is State.STALE and [c.role for c in st.changes] == ["policy.ddpg_sc/seed0"]
     with pytest.raises(InputError):  # the weights no longer load as the campaign's policy
-        records.adversarial(root / "evidence", AdversarialResult.read(out), command=["cageverify"])
+        records.adversarial(root / "evidence", AdversarialCampaign.read(out), command=["cageverify"])
     shutil.rmtree(pol)  # another valid policy at the same path: not the one the campaign ran
     shutil.copytree(REPO / "training" / "runs" / "ddpg" / "seed0" / "policy", pol)
     with pytest.raises(InputError, match=r"policy 'ddpg_sc/seed0' changed since the campaign ran"):
-        records.adversarial(root / "evidence", AdversarialResult.read(out), command=["cageverify"])
+        records.adversarial(root / "evidence", AdversarialCampaign.read(out), command=["cageverify"])
 
 
 def test_an_ncap_campaign_is_recorded_with_a_table_per_policy(root: Path) -> None:
@@ -453,7 +453,7 @@ def test_an_ncap_campaign_is_recorded_with_a_table_per_policy(root: Path) -> Non
     spec = bundled(root)
     out = root / "campaigns" / "ncap"
     doc = ncap.evaluate([policies.parse("idm")], spec, out)
-    rec = records.ncap(root / "evidence", NcapResult.read(out), spec=spec, command=["cageverify", "evaluate", "ncap", "idm"])
+    rec = records.ncap(root / "evidence", NcapCampaign.read(out), spec=spec, command=["cageverify", "evaluate", "ncap", "idm"])
     reload(root, rec, root / "evidence")
     assert rec.id == "EV-ncap" and rec.kind is Kind.EVALUATE_NCAP
     on = sum(r["impact"] for r in doc["policies"]["idm"]["cage_on"])
@@ -472,16 +472,16 @@ def test_an_ncap_campaign_is_recorded_with_a_table_per_policy(root: Path) -> Non
     hit = {**doc["policies"]["idm"]["cage_off"][0], "impact": True, "impact_speed_kmh": 12.5}
     alone = {**doc, "policies": {"idm": {"cage_off": [hit, *doc["policies"]["idm"]["cage_off"][1:]],
                                          "cage_on": doc["policies"]["idm"]["cage_on"]}}}
-    rec = records.ncap(root / "evidence", NcapResult.of(alone, out / "ncap.json"), spec=spec, command=["cageverify"])
+    rec = records.ncap(root / "evidence", NcapCampaign.of(alone, out / "ncap.json"), spec=spec, command=["cageverify"])
     assert rec.figures["impacts_cage_off"] == off + 1
     assert rec.verdict is (Verdict.FAIL if on else Verdict.PASS)
     c_off = rec.check("idm.cage_off")
     assert c_off is not None and c_off.verdict is Verdict.FAIL and f"{hit['case']} at 12.5 km/h" in c_off.detail
     caged = {**doc, "policies": {"idm": {"cage_off": doc["policies"]["idm"]["cage_off"],
                                          "cage_on": [hit, *doc["policies"]["idm"]["cage_on"][1:]]}}}
-    assert records.ncap(root / "evidence", NcapResult.of(caged, out / "ncap.json"), spec=spec, command=["cageverify"]).verdict is Verdict.FAIL
+    assert records.ncap(root / "evidence", NcapCampaign.of(caged, out / "ncap.json"), spec=spec, command=["cageverify"]).verdict is Verdict.FAIL
     with pytest.raises(InputError, match="about a spec"):
-        records.ncap(root / "evidence", NcapResult.read(out), spec="specs/clean.toml", command=["cageverify"])
+        records.ncap(root / "evidence", NcapCampaign.read(out), spec="specs/clean.toml", command=["cageverify"])
 
 
 # ------------------------------------------------------------------ rss, envelope

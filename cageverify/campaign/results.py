@@ -110,7 +110,7 @@ class NaturalisticPolicy:
 
 
 @dataclass(frozen=True)
-class NaturalisticResult:
+class NaturalisticCampaign:
     """The naturalistic campaign of one folder, as its ``table.json`` has it."""
 
     source: Path
@@ -118,12 +118,12 @@ class NaturalisticResult:
     policies: tuple[NaturalisticPolicy, ...]
 
     @staticmethod
-    def read(out_dir: str | Path) -> NaturalisticResult:
+    def read(out_dir: str | Path) -> NaturalisticCampaign:
         """The result in the campaign folder ``out_dir``."""
-        return NaturalisticResult.of(None, Path(out_dir) / "table.json")
+        return NaturalisticCampaign.of(None, Path(out_dir) / "table.json")
 
     @staticmethod
-    def of(doc: Any, source: str | Path) -> NaturalisticResult:
+    def of(doc: Any, source: str | Path) -> NaturalisticCampaign:
         """The result of the document ``doc`` (read from ``source`` when None)."""
         d = _Doc(Path(source), "naturalistic campaign table", doc)
         rows = []
@@ -145,7 +145,7 @@ class NaturalisticResult:
                 intervention_rate=d.number(r.get("intervention_rate", 0.0), f"{f}.intervention_rate"),
                 paper=None if not paper else d.metrics(paper, f"{f}.paper"),
                 paper_column=None if column is None else d.text(column, f"{f}.paper_column")))
-        return NaturalisticResult(d.path, _spec_sha(d), tuple(rows))
+        return NaturalisticCampaign(d.path, _spec_sha(d), tuple(rows))
 
 
 # ------------------------------------------------------------------ adversarial
@@ -165,7 +165,7 @@ class AdversarialRow:
 
 
 @dataclass(frozen=True)
-class AdversarialResult:
+class AdversarialCampaign:
     """The adversarial campaign of one folder, as its ``adversarial.json`` has it."""
 
     source: Path
@@ -175,12 +175,12 @@ class AdversarialResult:
     figures: tuple[str, ...]  # the figure files beside the document
 
     @staticmethod
-    def read(out_dir: str | Path) -> AdversarialResult:
+    def read(out_dir: str | Path) -> AdversarialCampaign:
         """The result in the campaign folder ``out_dir``."""
-        return AdversarialResult.of(None, Path(out_dir) / "adversarial.json")
+        return AdversarialCampaign.of(None, Path(out_dir) / "adversarial.json")
 
     @staticmethod
-    def of(doc: Any, source: str | Path) -> AdversarialResult:
+    def of(doc: Any, source: str | Path) -> AdversarialCampaign:
         """The result of the document ``doc`` (read from ``source`` when None)."""
         d = _Doc(Path(source), "adversarial campaign result", doc)
         config = d.obj(d.root.get("config") or {}, "config")
@@ -199,7 +199,7 @@ class AdversarialResult:
                 min_th_s=d.maybe_number(r.get("min_th_s"), f"{f}.min_th_s"),
                 cases_saved=len(cases), cases_replayed=sum(bool(c.get("replayed")) for c in cases)))
         spec = config.get("spec")
-        return AdversarialResult(
+        return AdversarialCampaign(
             d.path, d.flag(config.get("cage_enabled", False), "config.cage_enabled"),
             None if spec is None else d.text(spec, "config.spec"), tuple(rows),
             tuple(d.text(x, "figures") for x in d.seq(d.root.get("figures", []), "figures")))
@@ -216,7 +216,7 @@ class NcapRun:
 
 
 @dataclass(frozen=True)
-class NcapResult:
+class NcapCampaign:
     """The Euro NCAP campaign of one folder, as its ``ncap.json`` has it: per policy, the
     runs with the cage on and with it off."""
 
@@ -225,12 +225,12 @@ class NcapResult:
     policies: Mapping[str, Mapping[str, tuple[NcapRun, ...]]]  # label -> "cage_on" / "cage_off" -> runs
 
     @staticmethod
-    def read(out_dir: str | Path) -> NcapResult:
+    def read(out_dir: str | Path) -> NcapCampaign:
         """The result in the campaign folder ``out_dir``."""
-        return NcapResult.of(None, Path(out_dir) / "ncap.json")
+        return NcapCampaign.of(None, Path(out_dir) / "ncap.json")
 
     @staticmethod
-    def of(doc: Any, source: str | Path) -> NcapResult:
+    def of(doc: Any, source: str | Path) -> NcapCampaign:
         """The result of the document ``doc`` (read from ``source`` when None)."""
         d = _Doc(Path(source), "Euro NCAP campaign result", doc)
         pols: dict[str, dict[str, tuple[NcapRun, ...]]] = {}
@@ -242,7 +242,7 @@ class NcapResult:
                     raise d.bad(f"{f}.{key}", "must be cage_on or cage_off")
                 runs[key] = tuple(_ncap_run(d, r, f"{f}.{key}[{j}]") for j, r in enumerate(d.seq(rs, f"{f}.{key}")))
             pols[d.text(label, "policies")] = runs
-        return NcapResult(d.path, _spec_sha(d), pols)
+        return NcapCampaign(d.path, _spec_sha(d), pols)
 
 
 def _ncap_run(d: _Doc, raw: Any, field: str) -> NcapRun:
@@ -256,5 +256,13 @@ def collisions(rows: Sequence[AdversarialRow]) -> int:
     return sum(sum(r.collisions) for r in rows)
 
 
-__all__ = ["MAX_RESULT_BYTES", "AdversarialResult", "AdversarialRow", "NaturalisticPolicy", "NaturalisticResult",
-           "NcapResult", "NcapRun", "collisions"]
+__all__ = [
+    "MAX_RESULT_BYTES",
+    "AdversarialCampaign",
+    "AdversarialRow",
+    "NaturalisticCampaign",
+    "NaturalisticPolicy",
+    "NcapCampaign",
+    "NcapRun",
+    "collisions",
+]

@@ -99,9 +99,9 @@ def naturalistic(
         fresh=fresh, progress=progress))
     if evidence:
         from cageverify import records
-        from cageverify.campaign.results import NaturalisticResult
+        from cageverify.campaign.results import NaturalisticCampaign
 
-        write_evidence(lambda: records.naturalistic(evidence, NaturalisticResult.read(out_dir), cage_enabled=cage,
+        write_evidence(lambda: records.naturalistic(evidence, NaturalisticCampaign.read(out_dir), cage_enabled=cage,
                                                     spec=spec, command=sys.argv))
     if json_out:
         print((out_dir / "table.json").read_text(encoding="utf-8"), end="")
@@ -132,9 +132,9 @@ def ncap(
         address=address, fresh=fresh, progress=progress))
     if evidence:
         from cageverify import records
-        from cageverify.campaign.results import NcapResult
+        from cageverify.campaign.results import NcapCampaign
 
-        write_evidence(lambda: records.ncap(evidence, NcapResult.read(out_dir), spec=spec, command=sys.argv))
+        write_evidence(lambda: records.ncap(evidence, NcapCampaign.read(out_dir), spec=spec, command=sys.argv))
     print((out_dir / ("ncap.json" if json_out else "ncap.md")).read_text(encoding="utf-8"), end="")
     # a finding when the cage-protected vehicle hits the target (the policy alone is reported, not judged)
     raise typer.Exit(exit_code(not r["impact"] for p in doc["policies"].values() for r in p.get("cage_on", [])))
@@ -174,9 +174,9 @@ def adversarial(
     rows = run_campaign(ctx, out_dir, json_out, run)
     if evidence:
         from cageverify import records
-        from cageverify.campaign.results import AdversarialResult
+        from cageverify.campaign.results import AdversarialCampaign
 
-        write_evidence(lambda: records.adversarial(evidence, AdversarialResult.read(out_dir), command=sys.argv))
+        write_evidence(lambda: records.adversarial(evidence, AdversarialCampaign.read(out_dir), command=sys.argv))
     if json_out:
         print((out_dir / "adversarial.json").read_text(encoding="utf-8"), end="")
     else:

@@ -24,7 +24,7 @@ from cageverify.records.common import (
 )
 
 if TYPE_CHECKING:
-    from cageverify.campaign.results import AdversarialResult, NaturalisticResult, NcapResult
+    from cageverify.campaign.results import AdversarialCampaign, NaturalisticCampaign, NcapCampaign
     from cageverify.spec import CageSpec
 
 
@@ -90,7 +90,7 @@ def _campaign_policies(out_dir: Path, labels: Iterable[str]) -> dict[str, Path]:
     return out
 
 
-def naturalistic(evidence_dir: str | Path, result: NaturalisticResult, *, cage_enabled: bool,
+def naturalistic(evidence_dir: str | Path, result: NaturalisticCampaign, *, cage_enabled: bool,
                  spec: CageSpec | str | Path | None, command: Sequence[str]) -> Evidence:
     """``EV-naturalistic`` (cages disabled) or ``EV-naturalistic-caged``: one check per
     policy (pass = no collision), the Table 3 metrics of each policy beside the
@@ -153,7 +153,7 @@ def naturalistic(evidence_dir: str | Path, result: NaturalisticResult, *, cage_e
                                   f"the naturalistic test, cages {caged}."})
 
 
-def adversarial(evidence_dir: str | Path, result: AdversarialResult, *, command: Sequence[str]) -> Evidence:
+def adversarial(evidence_dir: str | Path, result: AdversarialCampaign, *, command: Sequence[str]) -> Evidence:
     """``EV-adversarial``: one check per policy and lead speed range (pass = no
     adversary made it collide); artefacts adversarial.{json,md} and the figures;
     pass iff no collision."""
@@ -200,7 +200,7 @@ def adversarial(evidence_dir: str | Path, result: AdversarialResult, *, command:
                         figures=figures, checks=checks, artefacts=artefacts, captions=captions)
 
 
-def ncap(evidence_dir: str | Path, result: NcapResult, *, spec: CageSpec | str | Path | None,
+def ncap(evidence_dir: str | Path, result: NcapCampaign, *, spec: CageSpec | str | Path | None,
          command: Sequence[str]) -> Evidence:
     """``EV-ncap``: per policy a check with the cage on and one with it off (pass = no
     impact), a table of impacts; pass iff no impact with the cage on."""
