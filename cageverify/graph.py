@@ -14,6 +14,7 @@ Graphs are interpreted by the compiled kernel, by z3, by interval arithmetic and
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from fractions import Fraction
 from typing import Any
@@ -195,6 +196,22 @@ class GraphRecorder:
         return self._bool("is_finite", a)
 
 
+#: the boolean connectives of a graph
+BOOLEAN_OPS = ("and_", "or_", "not_")
+
+
+def three_valued(op: str, v: Sequence[bool | None]) -> bool | None:
+    """A boolean connective over True, False and None (undecided): Kleene's logic, the
+    way every enclosing interpreter (intervals, certificates) decides a boolean node."""
+    if op == "and_":
+        return False if False in v else (True if v[0] is True and v[1] is True else None)
+    if op == "or_":
+        return True if True in v else (False if v[0] is False and v[1] is False else None)
+    if op == "not_":
+        return None if v[0] is None else not v[0]
+    raise InternalError(f"{op} is not a boolean connective")
+
+
 def live_nodes(nodes: list[GraphNode] | tuple[GraphNode, ...], roots: list[int]) -> set[int]:
     """The nodes the ``roots`` depend on, the roots included."""
     live: set[int] = set()
@@ -208,4 +225,4 @@ def live_nodes(nodes: list[GraphNode] | tuple[GraphNode, ...], roots: list[int])
     return live
 
 
-__all__ = ["GraphNode", "GraphRecorder", "Sym", "live_nodes"]
+__all__ = ["BOOLEAN_OPS", "GraphNode", "GraphRecorder", "Sym", "live_nodes", "three_valued"]

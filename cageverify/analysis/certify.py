@@ -34,6 +34,7 @@ from fractions import Fraction
 from typing import Any
 
 from cageverify.errors import InternalError
+from cageverify.graph import BOOLEAN_OPS, three_valued
 
 #: outward rounding of nonlinear results and re-boxed states to multiples of 2^-bits
 PRECISION_BITS = 384
@@ -160,12 +161,8 @@ def _apply(n: Any, v: Sequence[Any], sym: _Symbols) -> Any:
         return _hull(sym, a, b)
     if op in ("lt", "le"):
         return _cmp(op, v[0], v[1])
-    if op == "and_":
-        return False if False in v else (True if v[0] is True and v[1] is True else None)
-    if op == "or_":
-        return True if True in v else (False if v[0] is False and v[1] is False else None)
-    if op == "not_":
-        return None if v[0] is None else not v[0]
+    if op in BOOLEAN_OPS:
+        return three_valued(op, v)
     if op == "where":
         c = v[0]
         if c is True:

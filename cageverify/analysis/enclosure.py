@@ -26,6 +26,7 @@ from cageverify.analysis.interval import (
 from cageverify.analysis.query import STATE
 from cageverify.analysis.step_graph import StepGraph, StepNode, dependents_of
 from cageverify.errors import InternalError
+from cageverify.graph import BOOLEAN_OPS, three_valued
 
 
 class AffineForm:
@@ -118,12 +119,8 @@ def _interval_apply(n: StepNode, v: Sequence[Any]) -> Any:
         return Interval(min(v[0].lo, v[1].lo), min(v[0].hi, v[1].hi))
     if op in ("lt", "le"):
         return decide_comparison(op, v[0], v[1])
-    if op == "and_":
-        return False if False in v else (True if v[0] is True and v[1] is True else None)
-    if op == "or_":
-        return True if True in v else (False if v[0] is False and v[1] is False else None)
-    if op == "not_":
-        return None if v[0] is None else not v[0]
+    if op in BOOLEAN_OPS:
+        return three_valued(op, v)
     if op == "where":
         c = v[0]
         if c is True:

@@ -153,7 +153,7 @@ def envelope(evidence_dir: str | Path, result_json_path: str | Path, summary: Ma
     other scalar figures; ``images`` PNG files (or a mapping file -> caption).
     Verdict: fail on a refuted cell, inconclusive on an unknown or an internal error,
     else pass (the prover's convention)."""
-    from cageverify import ops, rules
+    from cageverify import graph, kernel, ops, rules
     from cageverify.analysis import (
         bmc,
         certify,
@@ -200,7 +200,7 @@ def envelope(evidence_dir: str | Path, result_json_path: str | Path, summary: Ma
                         title=f"Bounded model checking of the caged closed loop ({s.name})",
                         about={"spec": spec_file(s), **code_roles(envelope_code, bmc, paving, query, step_graph,
                                                                    interval, enclosure, certify, z3work, dynamics,
-                                                                   rules, ops)},
+                                                                   rules, ops, graph, kernel)},
                         figures=figures, checks=checks, artefacts=artefacts, captions=captions, budgets=budgets,
                         reproducible=reproducible)
 
