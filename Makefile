@@ -79,7 +79,7 @@ evidence: $(STAMP)
 	$(BIN)/cageverify check-ledger proofs/kuutti2021 --evidence $(EV) > /dev/null; $(ok)
 	CI=true $(BIN)/cageverify record --id EV-property-tests --kind property_tests --about rules=cageverify/rules.py --about suites=property_tests -- python -m pytest -q property_tests > /dev/null; $(ok)
 	$(BIN)/cageverify record --id EV-mutation --kind mutation --about rules=cageverify/rules.py --about suites=property_tests -- python bench/mutation.py --jobs 2 > /dev/null; $(ok)
-	$(BIN)/cageverify record --id EV-backend-agreement --kind backend_agreement --about rules=cageverify/rules.py --about kernel=cageverify/kernel.py --about ops=cageverify/ops.py -- python -m pytest -q tests/test_backends.py > /dev/null; $(ok)
+	$(BIN)/cageverify record --id EV-backend-agreement --kind backend_agreement --about rules=cageverify/rules.py --about kernel=cageverify/kernel.py --about graph=cageverify/graph.py --about ops=cageverify/ops.py -- python -m pytest -q tests/test_backends.py > /dev/null; $(ok)
 	$(BIN)/cageverify envelope -o proofs/kuutti2021/envelope --evidence $(EV) > /dev/null; $(ok3)
 	$(BIN)/cageverify rss --evidence $(EV) > /dev/null; $(ok)
 	$(BIN)/python -c "from cageverify import records; records.train('$(EV)', '$(DDPG_SC)/seed0', 'training/ddpg_sc.toml', command=['cageverify', 'train', 'training/ddpg_sc.toml', '--seed', '0', '-o', '$(DDPG_SC)/seed0'])"
