@@ -65,13 +65,13 @@ class GraphRecorder:
             self._index[node] = idx
         return idx
 
-    def _i(self, v: Any) -> int:
+    def _node_of(self, v: Any) -> int:
         return v.node if isinstance(v, Sym) else int(v)
 
     def _out(self, idx: int) -> Any:
         return idx if self.exact else Sym(idx)
 
-    def _c(self, i: int) -> Fraction | bool | None:
+    def _const_value(self, i: int) -> Fraction | bool | None:
         n = self.nodes[i]
         return n.value if (self.exact and n.op == "const") else None
 
@@ -91,20 +91,20 @@ class GraphRecorder:
         return self._out(self._add(GraphNode("posinf")))
 
     def _fold(self, op: str, args: tuple[int, ...]) -> Any:
-        vals = [self._c(a) for a in args]
+        vals = [self._const_value(a) for a in args]
         if self.exact and all(v is not None for v in vals) and all(self.nodes[a].op != "posinf" for a in args):
             return getattr(self._exact_ops, op)(*vals)
         return None
 
     def _real(self, op: str, *args: Any) -> Any:
-        ix = tuple(self._i(a) for a in args)
+        ix = tuple(self._node_of(a) for a in args)
         v = self._fold(op, ix)
         if v is not None:
             return self.const(v)
         return self._out(self._add(GraphNode(op, ix)))
 
     def _bool(self, op: str, *args: Any) -> Any:
-        ix = tuple(self._i(a) for a in args)
+        ix = tuple(self._node_of(a) for a in args)
         v = self._fold(op, ix)
         if v is not None:
             return self._out(self._bconst(v))
@@ -112,32 +112,32 @@ class GraphRecorder:
 
     # ------------------------------------------------------------ the Ops interface
     def add(self, a: Any, b: Any) -> Any:
-        if self._c(self._i(b)) == 0:
+        if self._const_value(self._node_of(b)) == 0:
             return a
-        if self._c(self._i(a)) == 0:
+        if self._const_value(self._node_of(a)) == 0:
             return b
         return self._real("add", a, b)
 
     def sub(self, a: Any, b: Any) -> Any:
-        if self._c(self._i(b)) == 0:
+        if self._const_value(self._node_of(b)) == 0:
             return a
         return self._real("sub", a, b)
 
     def mul(self, a: Any, b: Any) -> Any:
-        ia, ib = self._i(a), self._i(b)
-        if self._c(ia) == 1:
+        ia, ib = self._node_of(a), self._node_of(b)
+        if self._const_value(ia) == 1:
             return b
-        if self._c(ib) == 1:
+        if self._const_value(ib) == 1:
             return a
-        if (self._c(ia) == 0 and self.nodes[ib].op != "posinf") or (self._c(ib) == 0 and self.nodes[ia].op != "posinf"):
+        if (self._const_value(ia) == 0 and self.nodes[ib].op != "posinf") or (self._const_value(ib) == 0 and self.nodes[ia].op != "posinf"):
             return self.const(Fraction(0))
         return self._real("mul", a, b)
 
     def div(self, a: Any, b: Any) -> Any:
-        ib = self._i(b)
-        if self._c(ib) == 0:
+        ib = self._node_of(b)
+        if self._const_value(ib) == 0:
             raise InternalError("the traced step divides by the constant 0")
-        if self._c(ib) == 1:
+        if self._const_value(ib) == 1:
             return a
         return self._real("div", a, b)
 
@@ -157,7 +157,7 @@ class GraphRecorder:
         return self._bool("le", a, b)
 
     def and_(self, a: Any, b: Any) -> Any:
-        ca, cb = self._c(self._i(a)), self._c(self._i(b))
+        ca, cb = self._const_value(self._node_of(a)), self._const_value(self._node_of(b))
         if ca is False or cb is False:
             return self._out(self._bconst(False))
         if ca is True:
@@ -167,7 +167,7 @@ class GraphRecorder:
         return self._bool("and_", a, b)
 
     def or_(self, a: Any, b: Any) -> Any:
-        ca, cb = self._c(self._i(a)), self._c(self._i(b))
+        ca, cb = self._const_value(self._node_of(a)), self._const_value(self._node_of(b))
         if ca is True or cb is True:
             return self._out(self._bconst(True))
         if ca is False:
@@ -180,8 +180,8 @@ class GraphRecorder:
         return self._bool("not_", a)
 
     def where(self, c: Any, a: Any, b: Any) -> Any:
-        ic, ia, ib = self._i(c), self._i(a), self._i(b)
-        cv = self._c(ic)
+        ic, ia, ib = self._node_of(c), self._node_of(a), self._node_of(b)
+        cv = self._const_value(ic)
         if cv is True:
             return a
         if cv is False:

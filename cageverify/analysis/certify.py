@@ -45,7 +45,7 @@ def _down(x: Fraction) -> Fraction:
     return x if x.denominator <= _SCALE else Fraction(math.floor(x * _SCALE), _SCALE)
 
 
-def _up(x: Fraction) -> Fraction:
+def _round_up_to_scale(x: Fraction) -> Fraction:
     return x if x.denominator <= _SCALE else Fraction(math.ceil(x * _SCALE), _SCALE)
 
 
@@ -89,10 +89,10 @@ class _Symbols:
         self.next = 0
 
     def box(self, lo: Fraction, hi: Fraction) -> Form:
-        lo, hi = _down(lo), _up(hi)
+        lo, hi = _down(lo), _round_up_to_scale(hi)
         if lo == hi:
             return Form(lo)
-        mid = _up((lo + hi) / 2)  # mid >= the true midpoint: the radius covers both ends
+        mid = _round_up_to_scale((lo + hi) / 2)  # mid >= the true midpoint: the radius covers both ends
         rad = max(mid - lo, hi - mid)
         self.next += 1
         return Form(mid, {self.next: rad})

@@ -94,7 +94,7 @@ from cageverify.train.nets import OBS_SCALE, Actor
 
 log = logging.getLogger(__name__)
 
-_U = 2.0**-53  # unit roundoff of binary64
+_UNIT_ROUNDOFF = 2.0**-53  # unit roundoff of binary64
 DEFAULT_SAMPLES = 10_000
 DEFAULT_SEED = 0
 DEFAULT_MARGIN = 1e-3  # hidden block of X kept >= margin I, in the normalised units
@@ -193,9 +193,9 @@ def verified_positive_definite(x: np.ndarray, abs_error: float = 0.0) -> bool:
     diag = np.diag(x)
     if np.any(diag <= 0):
         return False
-    g = (n + 1) * _U / (1 - (n + 1) * _U)
-    trace = math.fsum(diag.tolist()) * (1 + 4 * _U)
-    need = g / (1 - g) * trace * (1 + 4 * _U) + _U * float(diag.max()) + abs_error
+    g = (n + 1) * _UNIT_ROUNDOFF / (1 - (n + 1) * _UNIT_ROUNDOFF)
+    trace = math.fsum(diag.tolist()) * (1 + 4 * _UNIT_ROUNDOFF)
+    need = g / (1 - g) * trace * (1 + 4 * _UNIT_ROUNDOFF) + _UNIT_ROUNDOFF * float(diag.max()) + abs_error
     c = 2 * need + n * n * 2.0**-1000
     a = x.copy()
     a[np.diag_indices(n)] = diag - c
@@ -215,9 +215,9 @@ def _forming_error(ws: Sequence[np.ndarray], x: np.ndarray) -> float:
     were themselves rounded once, like W_0 / OBS_SCALE): each entry is a product of
     at most three roundings, or the rows of W_l^T W_l summed."""
     m = ws[-1].shape[0]
-    gm = (m + 2) * _U / (1 - (m + 2) * _U)
+    gm = (m + 2) * _UNIT_ROUNDOFF / (1 - (m + 2) * _UNIT_ROUNDOFF)
     wl = np.abs(ws[-1])
-    return 4 * _U * float(np.linalg.norm(x)) + 2 * gm * float(np.linalg.norm(wl.T @ wl))
+    return 4 * _UNIT_ROUNDOFF * float(np.linalg.norm(x)) + 2 * gm * float(np.linalg.norm(wl.T @ wl))
 
 
 @dataclass(frozen=True)

@@ -72,7 +72,6 @@ from fractions import Fraction
 from typing import Any, TypeVar
 
 import numpy as np
-import z3
 
 from cageverify import rules, runtime
 from cageverify.errors import InputError
@@ -317,10 +316,6 @@ def required_time_headway(acc: RssAccelerations, domain: SpeedDomain) -> Fractio
 _Z3 = Z3Ops()
 
 
-def _q(x: Fraction) -> z3.ArithRef:
-    return z3.RealVal(f"{x.numerator}/{x.denominator}")
-
-
 def cage_vs_rss_query(spec: CageSpec, friction: object, params: RssParams | None = None,
                       domain: SpeedDomain | None = None) -> Query:
     """The obligation ``rss.mu=<mu>``: no cage brakes  =>  gap >= d_min(v_host, v_lead, mu)."""
@@ -334,8 +329,8 @@ def cage_vs_rss_query(spec: CageSpec, friction: object, params: RssParams | None
     # no fault: symbolic reals are finite, and a fault brakes fully anyway
     brakes = [rules.cage_brake(_Z3, c, ms[c.metric]) for c in spec.cages]
     premises = [gap > 0,
-                vh >= _q(domain.v_host_min_mps), vh <= _q(domain.v_host_max_mps),
-                vl >= _q(domain.v_lead_min_mps), vl <= _q(domain.v_lead_max_mps),
+                vh >= _Z3.const(domain.v_host_min_mps), vh <= _Z3.const(domain.v_host_max_mps),
+                vl >= _Z3.const(domain.v_lead_min_mps), vl <= _Z3.const(domain.v_lead_max_mps),
                 *[b <= 0 for b in brakes]]
     d_rss = rss_distance_ops(_Z3, vh, vl, acc)
 
@@ -495,13 +490,13 @@ def render(sweep: RssSweep | RssCheck) -> str:
         acc = c.accelerations
         rows.append((format_value(c.friction),
                      f"{float(acc.min_brake_mps2):.3f} / {float(acc.max_brake_mps2):.3f}",
-                     c.verdict.value, _th(c.required_time_headway_s), detail, f"{c.seconds:.3f}"))
+                     c.verdict.value, _headway_text(c.required_time_headway_s), detail, f"{c.seconds:.3f}"))
     widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
     lines = ["  ".join(cell.ljust(widths[i]) for i, cell in enumerate(r)).rstrip() for r in rows]
     return head + "\n".join(lines) + "\n"
 
 
-def _th(x: Fraction | None) -> str:
+def _headway_text(x: Fraction | None) -> str:
     return "none suffices" if x is None else f"{float(x):.3f}"
 
 

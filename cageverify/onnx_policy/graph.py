@@ -120,22 +120,22 @@ def _unary(fn: Callable[[_Ctx, Array], Array]) -> _OpFn:
     return run
 
 
-def _f(x: Array, value: float) -> Any:
+def _float_like(x: Array, value: float) -> Any:
     """A float attribute in the tensor's own type: float32 stays float32."""
     return x.dtype.type(value)
 
 
 def _leaky_relu(ctx: _Ctx, x: Array) -> Array:
-    return np.where(x < 0, _f(x, ctx.attr("alpha", 0.01)) * x, x)
+    return np.where(x < 0, _float_like(x, ctx.attr("alpha", 0.01)) * x, x)
 
 
 def _elu(ctx: _Ctx, x: Array) -> Array:
-    neg = _f(x, ctx.attr("alpha", 1.0)) * (np.exp(np.minimum(x, _f(x, 0.0))) - _f(x, 1.0))
+    neg = _float_like(x, ctx.attr("alpha", 1.0)) * (np.exp(np.minimum(x, _float_like(x, 0.0))) - _float_like(x, 1.0))
     return np.where(x < 0, neg, x)
 
 
 def _sigmoid(ctx: _Ctx, x: Array) -> Array:
-    one = _f(x, 1.0)
+    one = _float_like(x, 1.0)
     with np.errstate(over="ignore"):
         e = np.exp(-np.abs(x))  # never overflows; both branches are the exact logistic
         return np.where(x >= 0, one / (one + e), e / (one + e))
@@ -156,7 +156,7 @@ def _gemm(ctx: _Ctx, xs: list[Array | None]) -> list[Array]:
     alpha, beta = float(ctx.attr("alpha", 1.0)), float(ctx.attr("beta", 1.0))
     y = np.matmul(a, b)
     if alpha != 1.0:
-        y = _f(y, alpha) * y
+        y = _float_like(y, alpha) * y
     if c is not None and beta != 0.0:
         _same_type(a, c)
         if ctx.opset < 7 and not ctx.attr("broadcast", 0):
@@ -169,7 +169,7 @@ def _gemm(ctx: _Ctx, xs: list[Array | None]) -> list[Array]:
                 ok = False
             if not ok:
                 raise _OpError(f"C of shape {c.shape} does not broadcast to {y.shape}")
-        y = y + (c if beta == 1.0 else _f(c, beta) * c)
+        y = y + (c if beta == 1.0 else _float_like(c, beta) * c)
     return [y]
 
 
@@ -184,8 +184,8 @@ def _clip(ctx: _Ctx, xs: list[Array | None]) -> list[Array]:
     if ctx.opset < 11:
         lo: Any = ctx.attr("min")
         hi: Any = ctx.attr("max")
-        lo = None if lo is None else _f(x, lo)
-        hi = None if hi is None else _f(x, hi)
+        lo = None if lo is None else _float_like(x, lo)
+        hi = None if hi is None else _float_like(x, hi)
     else:
         lo = xs[1].reshape(()) if len(xs) > 1 and xs[1] is not None else None
         hi = xs[2].reshape(()) if len(xs) > 2 and xs[2] is not None else None
@@ -362,12 +362,12 @@ _OPS: dict[str, _OpFn] = {
     "Sub": _binary(np.subtract),
     "Mul": _binary(np.multiply),
     "Div": _binary(_div),
-    "Relu": _unary(lambda c, x: np.maximum(x, _f(x, 0.0))),
+    "Relu": _unary(lambda c, x: np.maximum(x, _float_like(x, 0.0))),
     "LeakyRelu": _unary(_leaky_relu),
     "Elu": _unary(_elu),
     "Tanh": _unary(lambda c, x: np.tanh(x)),
     "Sigmoid": _unary(_sigmoid),
-    "Softplus": _unary(lambda c, x: np.logaddexp(_f(x, 0.0), x)),
+    "Softplus": _unary(lambda c, x: np.logaddexp(_float_like(x, 0.0), x)),
     "Clip": _clip,
     "Flatten": _flatten,
     "Reshape": _reshape,

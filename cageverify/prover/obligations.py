@@ -61,10 +61,6 @@ _Z3 = Z3Ops()
 _ZERO, _ONE = z3.RealVal(0), z3.RealVal(1)
 
 
-def _q(x: Fraction) -> z3.ArithRef:
-    return z3.RealVal(f"{x.numerator}/{x.denominator}")
-
-
 def _z3_max(a: z3.ArithRef, b: z3.ArithRef) -> z3.ArithRef:
     return z3.If(a >= b, a, b)
 
@@ -97,7 +93,7 @@ def _state_slack(spec: CageSpec, ev: rules.Evaluation[Any, bool]) -> float:
     return out
 
 
-def _f(x: Any) -> float:
+def _bound_or_inf(x: Any) -> float:
     return math.inf if x is None else float(x)
 
 
@@ -105,7 +101,7 @@ def _np_cage(cage: Cage, m: Fraction | None, *, closed_right: bool = True, nudge
     """The cage's brake computed by the runtime's numpy evaluator at a metric
     value rounded to float64 (``nudge``: the next float above, for a right limit)."""
     ops = NumpyOps(np.float64)
-    x = np.array([_f(m)])
+    x = np.array([_bound_or_inf(m)])
     if nudge:
         x = np.nextafter(x, np.inf)
     with np.errstate(all="ignore"):
@@ -134,9 +130,9 @@ def _np_matches_cage(cage: Cage, m: Fraction | None) -> str | None:
     """numpy's brake at float64(m) equals the exact brake at m, to rounding, unless
     rounding legitimately moved the metric across a breakpoint."""
     got, want = _np_cage(cage, m), _exact_cage(cage, m)
-    if _close(got, want, _cage_slack(cage, m)) or _segment_mismatch(cage, m, _f(m)):
+    if _close(got, want, _cage_slack(cage, m)) or _segment_mismatch(cage, m, _bound_or_inf(m)):
         return None
-    return f"numpy brake {got!r} at metric {_f(m)!r} differs from the exact {want}"
+    return f"numpy brake {got!r} at metric {_bound_or_inf(m)!r} differs from the exact {want}"
 
 
 def _np_matches_state(spec: CageSpec, g: Any, v: Any, w: Any) -> str | None:
@@ -252,7 +248,7 @@ def _state(qb: QueryBuilder, suffix: str = "") -> tuple[z3.ArithRef, z3.ArithRef
 
 
 def _np_eval(spec: CageSpec, gap: Any, vh: Any, vl: Any, a: Any) -> runtime.CageResult:
-    return runtime.evaluate(spec, [_f(gap)], [_f(vh)], [_f(vl)], [_f(a)])
+    return runtime.evaluate(spec, [_bound_or_inf(gap)], [_bound_or_inf(vh)], [_bound_or_inf(vl)], [_bound_or_inf(a)])
 
 
 def cage_full_brake_at_contact(spec: CageSpec, cage: Cage) -> Query:
@@ -306,7 +302,7 @@ def _arbitration_query(spec: CageSpec, oid: str, description: str,
         g, v, w, a, f = (cex[k] for k in ("gap_m", "v_host_mps", "v_lead_mps", "action", "fault"))
         assert isinstance(a, Fraction) and isinstance(f, bool)
         if f:  # a fault is a non-finite input at run time: feed the runtime a NaN gap
-            res = runtime.evaluate(spec, [math.nan], [_f(v)], [_f(w)], [_f(a)])
+            res = runtime.evaluate(spec, [math.nan], [_bound_or_inf(v)], [_bound_or_inf(w)], [_bound_or_inf(a)])
         else:
             res = _np_eval(spec, g, v, w, a)
         why = check(res, a, f)
@@ -315,7 +311,7 @@ def _arbitration_query(spec: CageSpec, oid: str, description: str,
     return Query(oid, description, qb, extra, conclusion, witnesses, replay)
 
 
-def _np(res: runtime.CageResult) -> dict[str, float]:
+def _numpy_values(res: runtime.CageResult) -> dict[str, float]:
     out = {k: float(getattr(res, k)[0]) for k in ("demand", "throttle", "brake", "action")}
     out.update({f"cage:{k}": float(v[0]) for k, v in res.cage_brake.items()})
     return out
@@ -331,7 +327,7 @@ def arbitration_dominance(spec: CageSpec) -> Query:
         return [], z3.And(brake >= b_pi, *[brake >= b for b in ev.cage_brakes.values()])
 
     def check(res: runtime.CageResult, a: Fraction, fault: bool) -> str | None:
-        r = _np(res)
+        r = _numpy_values(res)
         b_pi = max(-_sat(a), 0.0)
         ok = r["brake"] >= b_pi and all(r["brake"] >= r[f"cage:{c.name}"] for c in spec.cages)
         return "brake dominates" if ok else None
@@ -349,7 +345,7 @@ def arbitration_minimality(spec: CageSpec) -> Query:
         return [], ev.arbitration.brake == largest
 
     def check(res: runtime.CageResult, a: Fraction, fault: bool) -> str | None:
-        r = _np(res)
+        r = _numpy_values(res)
         largest = max([max(-_sat(a), 0.0)] + [r[f"cage:{c.name}"] for c in spec.cages])
         return "brake is the largest demand" if r["brake"] == largest else None
 
@@ -367,7 +363,7 @@ def arbitration_transparency(spec: CageSpec) -> Query:
         return quiet, passes
 
     def check(res: runtime.CageResult, a: Fraction, fault: bool) -> str | None:
-        r = _np(res)
+        r = _numpy_values(res)
         x = _sat(a)
         same = r["action"] == x and r["throttle"] == max(x, 0.0) and r["brake"] == max(-x, 0.0)
         return "policy command passes through" if same and not bool(res.intervened[0]) else None
@@ -383,7 +379,7 @@ def arbitration_exclusive_pedals(spec: CageSpec) -> Query:
         return [], z3.Not(z3.And(arb.throttle > 0, arb.brake > 0))
 
     def check(res: runtime.CageResult, a: Fraction, fault: bool) -> str | None:
-        r = _np(res)
+        r = _numpy_values(res)
         return "pedals exclusive" if not (r["throttle"] > 0 and r["brake"] > 0) else None
 
     return _arbitration_query(spec, "arbitration.exclusive_pedals",
@@ -396,7 +392,7 @@ def arbitration_fail_safe(spec: CageSpec) -> Query:
         return [ev.fault], z3.And(arb.brake == 1, arb.throttle == 0)
 
     def check(res: runtime.CageResult, a: Fraction, fault: bool) -> str | None:
-        r = _np(res)
+        r = _numpy_values(res)
         return "full braking on fault" if r["brake"] == 1.0 and r["throttle"] == 0.0 else None
 
     return _arbitration_query(spec, "arbitration.fail_safe",
