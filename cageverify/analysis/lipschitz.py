@@ -1,74 +1,10 @@
 """Certified Lipschitz bounds of a trained actor's feed-forward part (LipSDP-Neuron).
 
-The map bounded
----------------
-For a policy folder (:func:`cageverify.train.export.load_policy`), in the l2
-norm, *from the raw observation* x = [v m/s, v_dot m/s^2, v_rel m/s, TH s] (the
-observation scaling :data:`~cageverify.train.nets.OBS_SCALE` is part of the map:
-the first layer's weights are divided by it) to
-
-* **shallow actor**: the action *before* the tanh, head(relu(W_0 (x / s) + b_0)).
-  The whole actor is covered: tanh is 1-Lipschitz, so the action itself has
-  at most the same constant;
-* **deep actor**: the 50 features the three ReLU layers hand to the LSTM,
-  relu(W_2 relu(W_1 relu(W_0 (x / s) + b_0) + b_1) + b_2), per time step. The
-  LSTM and the head are **not covered**: this is no bound on the deep actor's
-  action.
-
-Biases do not change a Lipschitz constant. The constant is that of the network
-in exact real arithmetic with the shipped (float32) weights; float32 rounding
-when torch evaluates it is not covered.
-
-Three numbers per map
----------------------
-* **LipSDP** (Fazlyab, Robey, Hassani, Morari, Pappas 2019, "Efficient and
-  Accurate Estimation of Lipschitz Constants for Deep Neural Networks",
-  NeurIPS, Theorem 2 with the LipSDP-Neuron multipliers: ReLU is
-  slope-restricted in [alpha, beta] = [0, 1], one multiplier lambda_i >= 0 per
-  neuron, T = diag(lambda)): with x = [x^0; ...; x^l] the input and the hidden
-  layers' outputs, A = [blkdiag(W_0, ..., W_{l-1}) 0] and B = [0 I],
-
-      M(rho, T) = [A; B]^T [[-2 alpha beta T, (alpha + beta) T], [(alpha + beta) T, -2 T]] [A; B]
-                  + blkdiag(-rho I, 0, ..., 0, W_l^T W_l)  <=  0                       (LipSDP)
-
-  implies ||f(x) - f(y)|| <= sqrt(rho) ||x - y||; minimise rho. (The coupled
-  "LipSDP-Network" multipliers of the same paper were later found to be
-  unsound in general; only the per-neuron ones are used.) M is block
-  tridiagonal: blocks -rho I (input), -2 T_k (hidden; the last also
-  + W_l^T W_l) on the diagonal, W_{k-1}^T T_k beside it. The SDP is solved with
-  cvxpy and an open solver (SCS by default: CLARABEL's interior point forms a
-  dense KKT block of size n(n+1)/2 for an n x n cone and takes minutes on the
-  deep actor's n = 154). Before solving, every layer is divided by a power of two
-  near its spectral norm (exact in floating point; ReLU is positively
-  homogeneous, so the constant scales back by the product of those powers), and
-  the hidden block is kept >= ``margin`` I so the certificate below has room.
-* **naive**: the product of the layers' spectral norms (ReLU is 1-Lipschitz);
-  LipSDP is never worse, in exact arithmetic.
-* **sampled**: the largest local constant (gradient norm for the scalar
-  shallow output, spectral norm of the 50 x 4 Jacobian for the deep features)
-  over ``samples`` observations drawn uniformly (seeded) from the simulator's
-  observation box (:data:`cageverify.sim.vector.OBS_LOW` / ``OBS_HIGH``:
-  v [0, 80] m/s, v_dot [-15, 15] m/s^2, v_rel [-80, 80] m/s, TH [0, 10] s),
-  computed by torch autograd on the actor's own modules in float64. Every
-  sampled value is a lower bound of the true constant, so
-  sampled <= true <= LipSDP <= naive.
-
-What "certified" means here
----------------------------
-The solver's answer is not trusted. From its multipliers lambda (clipped at 0)
-the smallest admissible rho is recomputed by a Schur complement,
-rho* = lambda_max(X_12 X_22^{-1} X_21) for X = -M (X_22 the hidden block,
-which must be positive definite), raised by a small relative slack, and then
-X(rho, lambda) is **verified positive definite** in floating point with a
-rigorous rounding-error bound: a floating-point Cholesky factorisation of
-X - c I that runs to completion proves X > 0 when c exceeds
-gamma_{n+1}/(1 - gamma_{n+1}) tr(X) (the backward error of Cholesky, Higham,
-"Accuracy and Stability of Numerical Algorithms", 2nd ed., Thm 10.3, bounded as
-in Rump, "Verification of positive definiteness", BIT 46, 2006) plus the
-rounding of the shift and of forming X (we take twice that). That proves
-M(rho, lambda) <= 0 for the exact network, so sqrt(rho), rounded up, is a
-certified upper bound (given IEEE-754 binary64 arithmetic). If any step fails
-the bound is reported as *not certified* (``lipsdp`` None), never guessed.
+Per actor three numbers: the LipSDP bound (Fazlyab et al. 2019, per-neuron multipliers),
+certified by re-deriving rho from the solver's multipliers and a rigorous floating-point
+Cholesky proof of the LMI (never the solver's word), the naive product of spectral norms,
+and a sampled lower bound. What is bounded (the shallow actor whole, the deep actor's
+ReLU features only) and why the certificate holds: docs/lipschitz.md.
 """
 
 from __future__ import annotations
