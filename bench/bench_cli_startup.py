@@ -48,6 +48,9 @@ def _env() -> dict[str, str]:
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join(p for p in (str(ROOT), env.get("PYTHONPATH")) if p)
     env["PYTHONWARNINGS"] = "ignore"
+    # a user's interpreter caches bytecode: without the .pyc files every process would
+    # compile cageverify's sources again (this machine's shell sets PYTHONDONTWRITEBYTECODE)
+    env.pop("PYTHONDONTWRITEBYTECODE", None)
     return env
 
 
