@@ -34,7 +34,7 @@ class CemBudget:
     population: int = 256
     rounds: int = 8
     elite: int = 24
-    segments: int = 10
+    segments: int = 6
 
     def __post_init__(self) -> None:
         if self.population < 16 or self.rounds < 1 or self.segments < 1 or not 1 <= self.elite < self.population:
