@@ -7,6 +7,7 @@ ill-typed field is one :class:`~cageverify.errors.InputError` naming the file an
 from __future__ import annotations
 
 import math
+import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,19 +20,24 @@ from cageverify.io import load_json
 MAX_RESULT_BYTES = 256 * 2**20
 
 
+def read_result_json(path: str | Path, what: str) -> Any:
+    """A command's JSON output (``what`` names it in errors), read as untrusted input
+    (:func:`cageverify.io.load_json`): the one way the campaigns' and the records' results
+    are read back."""
+    if not os.path.lexists(path):
+        raise InputError(path, None, f"no such file: not a {what}")
+    try:
+        return load_json(path, max_bytes=MAX_RESULT_BYTES)
+    except InputError as e:
+        raise InputError(path, e.field, f"not a readable {what} ({e.problem})") from None
+
+
 class _Doc:
     """Typed access to one JSON document, every problem named by file and field."""
 
     def __init__(self, path: Path, what: str, root: Any = None) -> None:
         self.path = path
-        if root is None:
-            if not path.is_file():
-                raise InputError(path, None, f"no such file: not a {what}")
-            try:
-                root = load_json(path, max_bytes=MAX_RESULT_BYTES)
-            except InputError as e:
-                raise InputError(path, e.field, f"not a readable {what} ({e.problem})") from None
-        self.root = root
+        self.root = read_result_json(path, what) if root is None else root
         if not isinstance(self.root, dict):
             raise InputError(path, None, f"not a {what}: the document must be an object")
 
@@ -265,4 +271,5 @@ __all__ = [
     "NcapCampaign",
     "NcapRun",
     "collisions",
+    "read_result_json",
 ]

@@ -4,7 +4,6 @@ is about, the spec a record cites, a command's JSON output read as untrusted inp
 
 from __future__ import annotations
 
-import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from types import ModuleType
@@ -12,10 +11,10 @@ from typing import TYPE_CHECKING, Any
 
 import cageverify
 from cageverify import evidence as ev
-from cageverify.campaign.results import MAX_RESULT_BYTES  # the largest result or metrics file read
+from cageverify.campaign.results import MAX_RESULT_BYTES
+from cageverify.campaign.results import read_result_json as read_document
 from cageverify.errors import InputError, InternalError
 from cageverify.evidence import Check, Evidence, Kind, Table, Verdict
-from cageverify.io import load_json
 
 if TYPE_CHECKING:
     from cageverify.spec import CageSpec
@@ -184,13 +183,12 @@ def write_record(evidence_dir: str | Path, *, id: str, kind: Kind, command: Sequ
 
 
 def read_result_json(path: Path, what: str) -> Any:
-    """A command's JSON output, read as untrusted input (:func:`cageverify.io.load_json`)."""
-    if not os.path.lexists(path):
-        raise RecordError(path, None, f"no such file: not a {what}")
+    """A command's JSON output, read as untrusted input (:func:`cageverify.campaign.results.read_result_json`),
+    a problem with it a :class:`RecordError`."""
     try:
-        return load_json(path, max_bytes=MAX_RESULT_BYTES)
+        return read_document(path, what)
     except InputError as e:
-        raise RecordError(path, e.field, f"not a readable {what} ({e.problem})") from None
+        raise RecordError(e.source, e.field, e.problem) from None
 
 
 def campaign_manifest(out: Path) -> list[Path]:
