@@ -47,6 +47,7 @@ bench: $(STAMP)
 	$(BIN)/python bench/bench_env.py
 	$(BIN)/python bench/bench_audit.py
 	$(BIN)/python bench/bench_bmc.py
+	$(BIN)/python bench/bench_reach.py
 	$(BIN)/python bench/bench_falsify.py
 	$(BIN)/python bench/bench_determinism.py
 

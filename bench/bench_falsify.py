@@ -1,5 +1,5 @@
 """How many of the envelope's unknown cells are unsafe: the cross-entropy search
-(`cageverify.analysis.cem`) against the built-in random search at the same candidate
+(`cageverify.analysis.bmc.cem`) against the built-in random search at the same candidate
 budget, on the unknown cells of `proofs/kuutti2021/envelope/envelope.json`.
 
 Every hit is certified in exact arithmetic (`bmc.certify_collision`): only a certified
@@ -25,7 +25,7 @@ sys.path.insert(0, str(ROOT))
 from cageverify import spec as specmod  # noqa: E402
 from cageverify.analysis import bmc, envelope  # noqa: E402
 from cageverify.analysis.bmc import LeadBounds  # noqa: E402
-from cageverify.analysis.cem import CemBudget, cem_falsify  # noqa: E402
+from cageverify.analysis.bmc.cem import CemBudget, cem_falsify  # noqa: E402
 
 
 def main() -> None:

@@ -12,7 +12,7 @@ import pytest
 from cageverify import spec as specmod
 from cageverify.analysis import bmc, envelope
 from cageverify.analysis.bmc import InitialBox, LeadBounds
-from cageverify.analysis.cem import CemBudget, cem_falsify
+from cageverify.analysis.bmc.cem import CemBudget, cem_falsify
 from cageverify.prover import ProofVerdict
 
 TOY = Path(__file__).resolve().parent / "specs" / "toy"

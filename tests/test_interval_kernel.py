@@ -132,9 +132,16 @@ def test_a_batch_is_its_boxes_one_by_one(data) -> None:
     for pa, pb in pairs:  # the scalar Interval is the same kernel
         ia, ib = K.Interval(*pa), K.Interval(*pb)
         for got, op in ((ia + ib, K.iv_add), (ia - ib, K.iv_sub), (ia * ib, K.iv_mul), (ia / ib, K.iv_div)):
-            assert got == K.Interval.of_batch(op(one(pa), one(pb)))
-        assert ia.square() == K.Interval.of_batch(K.iv_square(one(pa)))
-        assert -ia == K.Interval.of_batch(K.iv_neg(one(pa)))
+            assert bits(got) == bits(K.Interval.of_batch(op(one(pa), one(pb))))
+        assert bits(ia.square()) == bits(K.Interval.of_batch(K.iv_square(one(pa))))
+        assert bits(-ia) == bits(K.Interval.of_batch(K.iv_neg(one(pa))))
+        c = Fraction(data.draw(st.integers(-10 ** 6, 10 ** 6)), data.draw(st.integers(1, 10 ** 6)))
+        assert bits(ia.scale(c)) == bits(K.Interval.of_batch(K.iv_scale(one(pa), c)))
+
+
+def bits(iv: K.Interval) -> tuple[str, str]:
+    """The bounds bit for bit (the sign of a zero included)."""
+    return float(iv.lo).hex(), float(iv.hi).hex()
 
 
 @SETTINGS

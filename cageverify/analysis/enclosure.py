@@ -422,6 +422,106 @@ def affine_eval(graph: StepGraph, inputs: Sequence[Interval]) -> dict[int, Any]:
     return out
 
 
+def interval_apply(n: StepNode, v: Sequence[Any]) -> Any:
+    """One node by plain interval arithmetic over its arguments' enclosures."""
+    return _interval_apply(n, v)
+
+
+def guarded_where_interval(g: StepGraph, i: int, base: Mapping[int, Any]) -> Interval:
+    """A cage segment's where-node enclosed branch by branch under its guard."""
+    return _guarded_where(g, i, {}, base)
+
+
+def relational_where_interval(g: StepGraph, i: int, base: Mapping[int, Any]) -> Interval:
+    """where(x < y, ..) of two variables enclosed branch by branch, each narrowed."""
+    return _relational_where(g, i, base)
+
+
+def _assume(g: StepGraph, env: dict[int, Interval], base: Mapping[int, Any], c: int, holds: bool) -> bool:
+    """Narrow ``env`` to the points where boolean node c is ``holds`` (HC4 through the
+    comparison, backwards into what its sides are computed from). False: no such point."""
+    n = g.nodes[c]
+    if base.get(c) is (not holds):
+        return False
+    if n.op == "not_":
+        return _assume(g, env, base, n.args[0], not holds)
+    if (n.op == "and_" and holds) or (n.op == "or_" and not holds):
+        return all(_assume(g, env, base, a, holds) for a in n.args)
+    if n.op not in ("lt", "le"):
+        return True  # nothing known to narrow with: every point may take the branch
+    x, y = n.args
+
+    def cur(j: int) -> Interval | None:
+        v = env.get(j, base.get(j))
+        return v if isinstance(v, Interval) else None
+
+    X, Y = cur(x), cur(y)
+    if X is None or Y is None:
+        return True
+    if holds:  # x <= y (closed: a superset of x < y)
+        return _narrow(g, env, base, x, -math.inf, Y.hi) and _narrow(
+            g, env, base, y, (cur(x) or X).lo, math.inf)
+    return _narrow(g, env, base, x, Y.lo, math.inf) and _narrow(g, env, base, y, -math.inf, (cur(x) or X).hi)
+
+
+def conditional_branches(g: StepGraph, i: int, base: Mapping[int, Any]) -> list[tuple[int, Interval]]:
+    """An undecided real where-node's branches that some point takes, each with its value's
+    enclosure on those points: the condition assumed (narrowed backwards through the
+    graph), every dependent node re-evaluated and met with its enclosure in ``base``."""
+    n = g.nodes[i]
+    parts: list[tuple[int, Interval]] = []
+    for branch, holds in ((n.args[1], True), (n.args[2], False)):
+        env: dict[int, Interval] = {}
+        if not _assume(g, env, base, n.args[0], holds):
+            continue
+        got = _refined_within(g, branch, env, base) if env else base[branch]
+        if got is not None:
+            parts.append((branch, got))
+    if not parts:
+        raise InternalError("empty enclosure in a conditional where")
+    return parts
+
+
+def _refined_within(g: StepGraph, i: int, env: Mapping[int, Interval], base: Mapping[int, Any]) -> Any:
+    """Node i re-evaluated with ``env``'s narrowed enclosures, every dependent node met
+    with its own enclosure in ``base`` (the narrowed points are among the enclosed ones).
+    None when a meet is empty: no point of the enclosure satisfies the assumption."""
+    region: set[int] = set()
+    for x in env:
+        region |= dependents_of(g, x)
+    memo: dict[int, Any] = {}
+
+    class _Empty(Exception):
+        pass
+
+    def ev(j: int) -> Any:
+        if j in env:
+            return env[j]
+        if j not in region:
+            return base[j]
+        if j in memo:
+            return memo[j]
+        nd = g.nodes[j]
+        old = base[j]
+        if isinstance(old, bool):
+            got: Any = old  # decided on every point, so on these
+        else:
+            got = _interval_apply(nd, [ev(a) for a in nd.args])
+            if isinstance(old, Interval) and isinstance(got, Interval):
+                got = meet(got, old.lo, old.hi)
+                if got is None:
+                    raise _Empty
+            elif old is not None and got is None:
+                got = old
+        memo[j] = got
+        return got
+
+    try:
+        return ev(i)
+    except _Empty:
+        return None
+
+
 def interval_step(graph: StepGraph, inputs: Sequence[Interval]) -> tuple[dict[str, Interval], dict[int, Any]]:
     """Enclosures of the post-step state for states and inputs in the given intervals
     (affine arithmetic within the step), and every node's enclosure or decision."""

@@ -222,27 +222,82 @@ class Interval:
         """The interval of a one-box enclosure."""
         return Interval(float(v[0][0]), float(v[1][0]))
 
+    # The operators below are the kernel's operations on one box, written on Python
+    # floats (a numpy call per bound costs more than the arithmetic): the same rounding
+    # policy line by line, and tests/test_interval_kernel.py holds them bit for bit equal
+    # to the batch operations on adversarial operands.
     def __add__(self, o: Interval) -> Interval:
-        return Interval.of_batch(iv_add(self.batch(), o.batch()))
+        return Interval(_add_down1(self.lo, o.lo), _add_up1(self.hi, o.hi))
 
     def __sub__(self, o: Interval) -> Interval:
-        return Interval.of_batch(iv_sub(self.batch(), o.batch()))
+        return Interval(_add_down1(self.lo, -o.hi), _add_up1(self.hi, -o.lo))
 
     def __neg__(self) -> Interval:
         return Interval(-self.hi, -self.lo)
 
     def __mul__(self, o: Interval) -> Interval:
-        return Interval.of_batch(iv_mul(self.batch(), o.batch()))
+        return Interval(*_mul1(self.lo, self.hi, o.lo, o.hi))
 
     def __truediv__(self, o: Interval) -> Interval:
-        return Interval.of_batch(iv_div(self.batch(), o.batch()))
+        lo, hi = o.lo, o.hi
+        if not (lo > 0 or hi < 0):
+            return Interval(-_INF, _INF)
+        r_lo, r_hi = _recip1(lo, hi)
+        return Interval(*_mul1(self.lo, self.hi, r_lo, r_hi))
 
     def square(self) -> Interval:
-        return Interval.of_batch(iv_square(self.batch()))
+        lo, hi = self.lo, self.hi
+        l2, h2 = lo * lo, hi * hi
+        if lo >= 0:
+            out_lo, out_hi = l2, h2
+        elif hi <= 0:
+            out_lo, out_hi = h2, l2
+        else:
+            out_lo, out_hi = 0.0, max(l2, h2)
+        return Interval(math.nextafter(out_lo, -_INF) if out_lo > 0 else out_lo, math.nextafter(out_hi, _INF))
 
     def scale(self, c: Fraction) -> Interval:
         """self * c for a rational constant c."""
-        return Interval.of_batch(iv_scale(self.batch(), c))
+        return Interval(*_mul1(self.lo, self.hi, *const_bounds(c)))
+
+
+def _add_down1(a: float, b: float) -> float:
+    """:func:`add_down` of one pair."""
+    s = a + b
+    if s != s:
+        return -_INF
+    if math.isinf(s):
+        return math.nextafter(s, -_INF) if s > 0 and math.isfinite(a) and math.isfinite(b) else s
+    bb = s - a
+    return math.nextafter(s, -_INF) if (a - (s - bb)) + (b - bb) < 0 else s
+
+
+def _add_up1(a: float, b: float) -> float:
+    """:func:`add_up` of one pair."""
+    s = a + b
+    if s != s:
+        return _INF
+    if math.isinf(s):
+        return math.nextafter(s, _INF) if s < 0 and math.isfinite(a) and math.isfinite(b) else s
+    bb = s - a
+    return math.nextafter(s, _INF) if (a - (s - bb)) + (b - bb) > 0 else s
+
+
+def _bound_product1(a: float, b: float) -> float:
+    return 0.0 if a == 0 or b == 0 else a * b
+
+
+def _mul1(alo: float, ahi: float, blo: float, bhi: float) -> tuple[float, float]:
+    """:func:`iv_mul` of one box."""
+    ps = (_bound_product1(alo, blo), _bound_product1(alo, bhi), _bound_product1(ahi, blo), _bound_product1(ahi, bhi))
+    return math.nextafter(min(ps), -_INF), math.nextafter(max(ps), _INF)
+
+
+def _recip1(lo: float, hi: float) -> tuple[float, float]:
+    """:func:`iv_recip` of one box that excludes 0."""
+    r_lo = (1.0 / hi if hi != 0 else math.copysign(_INF, hi)) if math.isfinite(hi) else 0.0
+    r_hi = _INF if lo == 0 else 1.0 / lo
+    return math.nextafter(r_lo, -_INF), math.nextafter(r_hi, _INF)
 
 
 def decide_comparison(op: str, a: Interval, b: Interval) -> bool | None:

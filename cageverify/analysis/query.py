@@ -172,9 +172,15 @@ class BmcConfig:
     use_z3: bool = True  # False: falsifier and intervals only (fast screening)
     use_intervals: bool = True  # False: no interval-only proof (z3 must prove it)
     search_candidates: int = 1024  # random adversaries tried in the simulator after the obvious ones (0: none)
+    #: rounds of the cross-entropy search after the random one (256 candidates a round; 0: none)
+    cem_rounds: int = 8
     #: [work units: a box mapped through the step is 1, a pass over the graph 64] work budget
     #: of the paving (0: not tried); 100000 is about 11 s on this project's 2-core machine
     paving_budget: int = 100_000
+    #: [work units: runs, one initial cell mapped through the horizon] budget of the zonotope
+    #: reachability and its refinement of the cell (0: not tried)
+    zonotope_runs: int = 32
+    zonotope_generators: int = 16  # generators each reachable set keeps (the initial cell's 4 among them)
     #: [s] outer wall-clock guard of one query (None: none). A verdict it cuts short is
     #: ``unknown`` for "wall-clock guard" and flagged not reproducible; the budgets above
     #: count work, so every other verdict is the same on any machine under any load.
@@ -190,7 +196,7 @@ class BmcConfig:
         object.__setattr__(self, "margin_m", parse_fraction(self.margin_m, "margin_m"))
         if self.margin_m < 0:
             raise BmcInputError(None, "margin_m", "must not be negative")
-        for name, low in (("z3_rlimit", 1), ("paving_budget", 0)):
+        for name, low in (("z3_rlimit", 1), ("paving_budget", 0), ("zonotope_runs", 0)):
             x = getattr(self, name)
             if isinstance(x, bool) or not isinstance(x, int) or not low <= x <= 10**12:
                 raise BmcInputError(None, name, f"must be an integer in [{low}, 10^12]")
@@ -200,6 +206,11 @@ class BmcConfig:
         if isinstance(self.search_candidates, bool) or not isinstance(self.search_candidates, int) \
                 or not 0 <= self.search_candidates <= 1_000_000:
             raise BmcInputError(None, "search_candidates", "must be an integer in [0, 1000000]")
+        if isinstance(self.cem_rounds, bool) or not isinstance(self.cem_rounds, int) or not 0 <= self.cem_rounds <= 4096:
+            raise BmcInputError(None, "cem_rounds", "must be an integer in [0, 4096]")
+        if isinstance(self.zonotope_generators, bool) or not isinstance(self.zonotope_generators, int) \
+                or not 4 <= self.zonotope_generators <= 256:
+            raise BmcInputError(None, "zonotope_generators", "must be an integer in [4, 256]")
         if not isinstance(self.pwl_pieces, int) or not 1 <= self.pwl_pieces <= 64:
             raise BmcInputError(None, "pwl_pieces", "must be an integer in [1, 64]")
         if not isinstance(self.grid_subdivisions, int) or not 1 <= self.grid_subdivisions <= 64:
@@ -209,6 +220,8 @@ class BmcConfig:
 def budget_json(cfg: BmcConfig) -> dict[str, Any]:
     """The budgets that decide a verdict (work counts), and the outer guard if any."""
     return {"z3_rlimit": cfg.z3_rlimit, "paving_boxes": cfg.paving_budget, "search_candidates": cfg.search_candidates,
+            "cem_candidates": 256 * cfg.cem_rounds, "zonotope_runs": cfg.zonotope_runs,
+            "zonotope_generators": cfg.zonotope_generators,
             "guard_s": cfg.guard_s}
 
 

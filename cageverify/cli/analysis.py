@@ -35,9 +35,12 @@ def envelope(
     out_dir: Annotated[Path, typer.Option("--out", "-o", help="envelope.json, envelope.png and every "
                                           "counterexample (scenario.toml + actions.npy).")] = Path("envelope"),
     at: Annotated[str | None, typer.Option(help="One query instead of the grid: v=25,th=2,closing=0,mu=0.8,"
-                                           "decel=6 (a point; host speed [m/s], headway [s], closing speed "
-                                           "[m/s], friction, lead's maximum deceleration [m/s^2]); gap=3 [m] "
-                                           "instead of th= for a host at rest (v=0).")] = None,
+                                           "decel=6 (host speed [m/s], headway [s], closing speed [m/s], "
+                                           "friction, lead's maximum deceleration [m/s^2]); gap=3 [m] instead "
+                                           "of th= for a host at rest (v=0); optionally a=-1 (the host's "
+                                           "initial acceleration [m/s^2], default 0). v, th, gap, closing and "
+                                           "a take ranges lo:hi (a cell: proved for every state in it, or the "
+                                           "largest proved sub-cells reported).")] = None,
     horizon: Annotated[float, typer.Option(help="Horizon [s] (at 25 Hz).", min=0.04, max=3600.0,
                                            callback=refuse_non_finite)] = 10.0,
     z3_rlimit: Annotated[int | None, typer.Option("--z3-rlimit", help="z3 work budget per query, in resource "
@@ -46,6 +49,10 @@ def envelope(
     paving_budget: Annotated[int | None, typer.Option("--paving-budget", help="Box-paving work budget per "
                                                       "query, in work units: 1 per box mapped, 64 per pass (default: "
                                                       "100000 for --at, 6000 per grid cell; 0: no paving).",
+                                                      min=0)] = None,
+    zonotope_runs: Annotated[int | None, typer.Option("--zonotope-runs", help="Zonotope reachability budget per "
+                                                      "query, in runs (a run maps one cell through the horizon; "
+                                                      "a cell that fails is split): default 32; 0: not tried.",
                                                       min=0)] = None,
     guard: Annotated[float | None, typer.Option("--guard", help="Outer wall-clock guard per query, in seconds (default: "
                                                 "none). A verdict it cuts short is unknown and flagged not "
@@ -74,14 +81,16 @@ def envelope(
         if at is not None:
             keys = ("v", "gap", "closing", "mu", "decel") if "gap=" in at.replace(" ", "") else \
                 ("v", "th", "closing", "mu", "decel")
-            vals = parse_keyvals(at, "--at", keys)
+            vals = parse_ranges(at, "--at", keys, optional=("a",), ranged=("v", "th", "gap", "closing", "a"))
             d = bmcmod.BmcConfig()
             cfg = replace(d, horizon_steps=steps, z3_rlimit=d.z3_rlimit if z3_rlimit is None else z3_rlimit,
-                          paving_budget=d.paving_budget if paving_budget is None else paving_budget, guard_s=guard)
-            v, cl = vals["v"], vals["closing"]
-            gap = vals["gap"] if "gap" in vals else v * vals["th"]
-            box = bmcmod.InitialBox.point(gap_m=gap, v_host_mps=v, v_lead_mps=v - cl)
-            res = bmcmod.bmc(cages, box, vals["mu"], lead=bmcmod.LeadBounds(a_min_mps2=-vals["decel"]),
+                          paving_budget=d.paving_budget if paving_budget is None else paving_budget, guard_s=guard,
+                          zonotope_runs=d.zonotope_runs if zonotope_runs is None else zonotope_runs)
+            box = bmcmod.InitialBox(v_host_mps=vals["v"], closing_mps=vals["closing"],
+                                    a_host_mps2=vals.get("a", (Fraction(0), Fraction(0))),
+                                    gap_m=vals.get("gap"), time_headway_s=vals.get("th"))
+            mu, decel = vals["mu"][0], vals["decel"][0]
+            res = bmcmod.bmc(cages, box, mu, lead=bmcmod.LeadBounds(a_min_mps2=-decel),
                              config=cfg, replay_dir=out_dir / "counterexample")
             if json_out:
                 print(json.dumps(res.to_json(), indent=2))
@@ -92,7 +101,7 @@ def envelope(
             base = envmod.ENVELOPE_CONFIG
             cfg = replace(base, horizon_steps=steps, z3_rlimit=base.z3_rlimit if z3_rlimit is None else z3_rlimit,
                           paving_budget=base.paving_budget if paving_budget is None else paving_budget,
-                          guard_s=guard)
+                          guard_s=guard, zonotope_runs=base.zonotope_runs if zonotope_runs is None else zonotope_runs)
             with progress_bar("envelope cells", quiet=json_out) as progress:
                 result = envmod.run_envelope(cages, config=cfg, out_dir=out_dir, jobs=jobs, use_cache=cache,
                                              progress=progress)
@@ -126,6 +135,35 @@ def envelope(
     except InputError as e:
         exit_bad_input(e)
     raise typer.Exit(exit_code(verdicts))
+
+
+def parse_ranges(text: str, option: str, keys: tuple[str, ...], *, optional: tuple[str, ...] = (),
+                 ranged: tuple[str, ...] = ()) -> dict[str, tuple[Fraction, Fraction]]:
+    """``k=v,k=lo:hi`` with exactly ``keys`` (and any of ``optional``): exact decimals, a
+    range ``lo:hi`` only for the keys in ``ranged``."""
+    out: dict[str, tuple[Fraction, Fraction]] = {}
+    allowed = keys + optional
+    for part in text.split(","):
+        k, sep, v = part.partition("=")
+        k = k.strip()
+        if not sep or k not in allowed:
+            raise InputError(None, option, f"expected {','.join(f'{x}=...' for x in keys)}, got {part.strip()!r}")
+        if k in out:
+            raise InputError(None, f"{option} {k}", "given twice")
+        lo_s, colon, hi_s = v.partition(":")
+        if colon and k not in ranged:
+            why = ("the step is traced at one friction" if k == "mu" else
+                   "the lead's braking limit is one bound of the adversary" if k == "decel" else "a single value")
+            raise InputError(None, f"{option} {k}", f"takes one value, not a range ({why})")
+        lo = parse_fraction(lo_s, None, f"{option} {k}")
+        hi = parse_fraction(hi_s, None, f"{option} {k}") if colon else lo
+        if lo > hi:
+            raise InputError(None, f"{option} {k}", f"empty range {lo}:{hi}")
+        out[k] = (lo, hi)
+    missing = [k for k in keys if k not in out]
+    if missing:
+        raise InputError(None, option, f"missing {', '.join(missing)}")
+    return out
 
 
 def parse_keyvals(text: str, option: str, keys: tuple[str, ...]) -> dict[str, Fraction]:

@@ -161,6 +161,7 @@ def envelope(evidence_dir: str | Path, result_json_path: str | Path, summary: Ma
         interval,
         paving,
         query,
+        reach,
         step_graph,
         z3work,
     )
@@ -198,9 +199,9 @@ def envelope(evidence_dir: str | Path, result_json_path: str | Path, summary: Ma
     return write_record(evidence_dir, id="EV-envelope", kind=Kind.ENVELOPE, command=command,
                         verdict=_verdict_of_counts(n["proved"], n["refuted"], n["unknown"], n["error"]),
                         title=f"Bounded model checking of the caged closed loop ({s.name})",
-                        about={"spec": spec_file(s), **code_roles(envelope_code, bmc, paving, query, step_graph,
-                                                                   interval, enclosure, certify, z3work, dynamics,
-                                                                   rules, ops, graph, kernel)},
+                        about={"spec": spec_file(s), **code_roles(envelope_code, bmc, paving, reach, query,
+                                                                   step_graph, interval, enclosure, certify, z3work,
+                                                                   dynamics, rules, ops, graph, kernel)},
                         figures=figures, checks=checks, artefacts=artefacts, captions=captions, budgets=budgets,
                         reproducible=reproducible)
 

@@ -32,7 +32,8 @@ def clear_simulator_cache() -> None:
     _SIMULATORS.clear()
 
 
-def _simulator(spec: CageSpec, params: VehicleParams, n: int) -> Any:
+def simulator(spec: CageSpec, params: VehicleParams, n: int) -> Any:
+    """The batched simulator of ``n`` lanes for a spec and vehicle, memoised by their content."""
     from cageverify.sim.vector import SimConfig, VectorFollowing
 
     key = (spec.content_digest, vehicle_key(params), n)
@@ -69,7 +70,7 @@ def falsify(spec: CageSpec, box: InitialBox, friction: Fraction, *, lead: LeadBo
     width = 32
     if len(plans) > width:
         raise InternalError("too many falsifier plans")
-    env = _simulator(spec, p, width)
+    env = simulator(spec, p, width)
     gap, v, vl, a = box_state_floats(box, *_risky_corner(box))
     scn = Scenario(name="falsify", description="", duration_s=float(n * dt), friction=float(friction),
                    gap_m=gap, v_host_mps=v, v_lead_mps=vl, a_host_mps2=a, profile="acceleration",
@@ -113,7 +114,7 @@ def search_falsify(spec: CageSpec, box: InitialBox, friction: Fraction, *, lead:
     dt = float(p.dt_s)
     rng = np.random.default_rng(seed)
     width = 512
-    env = _simulator(spec, p, width)
+    env = simulator(spec, p, width)
     a_min, a_max = float(lb.a_min_mps2), float(lb.a_max_mps2)
     gap_pair = box.gap_m if box.gap_m is not None else box.time_headway_s
     assert gap_pair is not None

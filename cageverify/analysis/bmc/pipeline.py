@@ -1,4 +1,4 @@
-"""One BMC query decided: falsifiers, intervals, random search, paving, then z3.
+"""One BMC query decided: falsifiers, intervals, zonotopes, random and cross-entropy search, paving, then z3.
 
 :func:`bmc` runs the methods cheapest first (docs/closed_loop.md, "How a query is
 decided") and returns a :class:`BmcResult`: the verdict, the steps proved, the
@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from cageverify.analysis import paving
+from cageverify.analysis.bmc.cem import CemBudget, cem_falsify
 from cageverify.analysis.bmc.counterexample import (
     Counterexample,
     CounterexampleReplay,
@@ -38,6 +39,7 @@ from cageverify.analysis.query import (
     check_friction,
     query_seed,
 )
+from cageverify.analysis.reach import prove as reach
 from cageverify.analysis.z3work import GUARD_REASON
 from cageverify.prover.engine import ProofVerdict
 from cageverify.sim.dynamics import VehicleParams
@@ -153,11 +155,12 @@ def bmc(spec: CageSpec, box: InitialBox, friction: object, *, lead: LeadBounds |
     n = cfg.horizon_steps
     base = {"box": box, "friction": mu, "lead": lb, "dt_s": p.dt_s, "horizon_steps": n}
     work: dict[str, int] = {}
+    zono_stats: dict[str, Any] = {}
 
     def done(verdict: ProofVerdict, *, proved: int, method: str, cex: Counterexample | None = None,
              rep: CounterexampleReplay | None = None, reason: str | None = None, stopped: bool | None = None,
              extra: Mapping[str, Any] | None = None, guard_hit: bool = False) -> BmcResult:
-        stats = {**ts.encoder.stats.to_json(), **(extra or {})}
+        stats = {**ts.encoder.stats.to_json(), **zono_stats, **(extra or {})}
         return BmcResult(verdict, proved_steps=proved, counterexample=cex, replay=rep, reason=reason,
                          method=method, seconds=time.perf_counter() - start, stopped_at_horizon=stopped,
                          stats=stats, reproducible=not guard_hit, budget=budget_json(cfg), work=dict(work),
@@ -179,6 +182,17 @@ def bmc(spec: CageSpec, box: InitialBox, friction: object, *, lead: LeadBounds |
     k_iv = interval_proof(ts) if cfg.use_intervals else 0
     if k_iv >= n:
         return done(ProofVerdict.PROVED, proved=n, method="intervals", stopped=False if lb.a_max_mps2 > 0 else None)
+    zono_note = ""
+    if cfg.zonotope_runs > 0:  # relational, and cheap: before the search and the paving
+        zp = reach.prove(ts.graph, box, ts.input_enclosure, n, generators=cfg.zonotope_generators,
+                         cells=cfg.zonotope_runs)
+        work["zonotope_runs"] = zp.runs
+        zono_stats["zonotope"] = zp.to_json()
+        if zp.proved:
+            return done(ProofVerdict.PROVED, proved=n, method="zonotope",
+                        stopped=False if lb.a_max_mps2 > 0 else None)
+        k_iv = max(k_iv, zp.proved_steps)
+        zono_note = f"; zonotope: {zp.reason}"
     if cfg.falsify and cfg.search_candidates > 0:
         cex = search_falsify(spec, box, mu, lead=lb, params=p, horizon_steps=n, candidates=cfg.search_candidates,
                              seed=query_seed(spec, box, mu, lb))
@@ -188,6 +202,16 @@ def bmc(spec: CageSpec, box: InitialBox, friction: object, *, lead: LeadBounds |
                 return done(ProofVerdict.REFUTED, proved=0, method="search", cex=cex, rep=rep)
             return done(ProofVerdict.ERROR, proved=0, method="search", cex=cex, rep=rep,
                         reason=f"the random search's collision does not replay: {rep.reason}")
+    if cfg.falsify and cfg.cem_rounds > 0:  # an optimising search where the random one found nothing
+        got = cem_falsify(spec, box, mu, lead=lb, params=p, horizon_steps=n, budget=CemBudget(rounds=cfg.cem_rounds),
+                          seed=query_seed(spec, box, mu, lb))
+        work["cem_candidates"] = got.candidates
+        if got.counterexample is not None:
+            rep = replayed(got.counterexample)
+            if rep.verdict is ProofVerdict.REFUTED:
+                return done(ProofVerdict.REFUTED, proved=0, method="cem", cex=got.counterexample, rep=rep)
+            return done(ProofVerdict.ERROR, proved=0, method="cem", cex=got.counterexample, rep=rep,
+                        reason=f"the cross-entropy search's collision does not replay: {rep.reason}")
     paving_note = ""
     if cfg.paving_budget > 0:
         pav = paving.prove(ts.graph, box, ts.input_enclosure, n, budget=cfg.paving_budget, guard_deadline=guard)
@@ -201,9 +225,10 @@ def bmc(spec: CageSpec, box: InitialBox, friction: object, *, lead: LeadBounds |
                         reason=f"{GUARD_REASON} ({cfg.guard_s:g} s) during the paving", guard_hit=True)
         k_iv = max(k_iv, pav.proved_steps)
         paving_note = f"; paving: {pav.reason}"
+    paving_note = zono_note + paving_note
     if not cfg.use_z3:
         return done(ProofVerdict.UNKNOWN, proved=k_iv, method="none",
-                    reason=f"z3 not run; intervals and paving prove {k_iv} steps, the falsifiers found nothing"
+                    reason=f"z3 not run; intervals, zonotopes and paving prove {k_iv} steps, the falsifiers found nothing"
                            f"{paving_note}")
     out = decide(ts, guard_deadline=guard, proved_upto=k_iv)
     work["z3_rlimit"] = out.rlimit_used
@@ -213,7 +238,7 @@ def bmc(spec: CageSpec, box: InitialBox, friction: object, *, lead: LeadBounds |
         both = max(out.depth, k_iv)
         return done(ProofVerdict.UNKNOWN, proved=both, method="z3", guard_hit=out.guard_hit,
                     reason=f"{out.reason} (collision-free proved for {both} steps: z3 {out.depth}, "
-                           f"intervals and paving {k_iv}){paving_note}")
+                           f"intervals, zonotopes and paving {k_iv}){paving_note}")
     assert out.model is not None
     cex = counterexample_from_model(ts, out.model, out.hit)
     rep = replayed(cex)
@@ -240,6 +265,12 @@ def render_result(result: BmcResult) -> str:
              result.statement,
              "budgets: " + ", ".join(f"{k} {v}" for k, v in result.budget.items() if v is not None)
              + "; work spent: " + (", ".join(f"{k} {v}" for k, v in result.work.items()) or "none")]
+    zono = result.stats.get("zonotope")
+    if isinstance(zono, dict) and not zono.get("proved") and zono.get("proved_cell_count"):
+        biggest = zono["proved_cells"][0]
+        dims = ", ".join(f"{k} {v[0]}..{v[1]}" for k, v in biggest.items() if v is not None and v[0] != v[1])
+        lines.append(f"zonotope: {zono['proved_cell_count']} sub-cells proved over all {result.horizon_steps} steps, "
+                     f"{zono['open_cell_count']} open; the largest proved: {dims or 'a point'}")
     cex = result.counterexample
     if cex is not None:
         lines.append(f"counterexample ({cex.source}): start gap {cex.gap_m:.6g} m, v_host {cex.v_host_mps:.6g} m/s, "

@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from cageverify.analysis.bmc.counterexample import Counterexample, box_state_floats
+from cageverify.analysis.bmc.falsifiers import simulator
 from cageverify.analysis.query import InitialBox, LeadBounds
 from cageverify.sim.dynamics import VehicleParams
 from cageverify.sim.scenario import Scenario
@@ -108,8 +109,6 @@ def cem_falsify(spec: CageSpec, box: InitialBox, friction: Fraction, *, lead: Le
     """Search the box and both adversaries' sequences for a collision within the horizon
     by the cross-entropy method (module doc). The first round with a collision ends the
     search and its earliest collision is returned."""
-    from cageverify.sim.vector import SimConfig, VectorFollowing
-
     b = budget or CemBudget()
     lb = lead or LeadBounds()
     p = params or VehicleParams()
@@ -122,7 +121,7 @@ def cem_falsify(spec: CageSpec, box: InitialBox, friction: Fraction, *, lead: Le
     mean = np.concatenate([np.full(4, 0.5), np.full(k, (a_min + a_max) / 2), np.full(k, 1.0)])
     std = np.concatenate([np.full(4, 0.5), np.full(k, (a_max - a_min) / 2), np.full(k, 1.0)])
     rng = np.random.default_rng(seed)
-    env = VectorFollowing(m, spec, cage_enabled=True, config=SimConfig(vehicle=p))
+    env = simulator(spec, p, m)
     stretch = np.minimum(np.arange(n) * k // max(n, 1), k - 1)  # the segment of each step
     best = np.inf
     for r in range(b.rounds):
