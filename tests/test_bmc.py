@@ -165,7 +165,7 @@ def test_full_braking_cage_is_proved_for_a_box(full_brake: specmod.CageSpec) -> 
                      closing_mps=(Fraction(0), Fraction(2)))
     for cfg in (BmcConfig(horizon_steps=40),
                 BmcConfig(horizon_steps=40, use_intervals=False, falsify=False, paving_budget=0,
-                          z3_rlimit=200_000_000)):
+                          zonotope_runs=0, z3_rlimit=200_000_000)):
         r = bmc.bmc(full_brake, box, MU, config=cfg)
         assert r.verdict is ProofVerdict.PROVED, r.reason
         assert r.proved_steps == 40 and r.counterexample is None

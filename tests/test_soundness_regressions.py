@@ -188,8 +188,9 @@ def test_no_verdict_depends_on_the_clock(monkeypatch: pytest.MonkeyPatch, full_b
                                          never_brake: specmod.CageSpec, bundled: specmod.CageSpec) -> None:
     """The same queries under a clock running 1000x fast (a machine 1000x slower) give the
     same verdicts, proved steps, counterexamples and work: every budget counts work. A
-    proof by paving, a refutation by z3, and an unknown at the z3 budget."""
-    small = BmcConfig(horizon_steps=250, paving_budget=3_000, z3_rlimit=20_000, search_candidates=64)
+    proof, a refutation by z3, an unknown at the z3 budget, and the same cell refuted by the
+    cross-entropy search (candidates counted)."""
+    small = BmcConfig(horizon_steps=250, paving_budget=3_000, z3_rlimit=20_000, search_candidates=64, cem_rounds=0)
     grid = envelope.EnvelopeGrid()
     cell = grid.cell_params()[150]  # v 20 m/s, TH 1 s, closing 0, mu 0.6, lead -3: unknown in the envelope
     queries = [(full_brake, InitialBox.point(gap_m=60, v_host_mps=30, v_lead_mps=30), LeadBounds(Fraction(-3)),
@@ -197,15 +198,18 @@ def test_no_verdict_depends_on_the_clock(monkeypatch: pytest.MonkeyPatch, full_b
                (never_brake, InitialBox.point(gap_m=2, v_host_mps=25, v_lead_mps=20), LeadBounds(),
                 BmcConfig(horizon_steps=12, falsify=False, use_intervals=False, paving_budget=0, check_every=12,
                           z3_rlimit=5_000_000)),
-               (bundled, grid.box(cell), LeadBounds(-cell["lead_decel_mps2"], grid.lead_a_max_mps2), small)]
-    quiet = [bmc.bmc(s, b, mu, lead=lb, config=c) for (s, b, lb, c), mu in zip(queries, [MU, MU, cell["friction"]],
-                                                                              strict=True)]
-    assert [r.verdict for r in quiet] == [ProofVerdict.PROVED, ProofVerdict.REFUTED, ProofVerdict.UNKNOWN]
+               (bundled, grid.box(cell), LeadBounds(-cell["lead_decel_mps2"], grid.lead_a_max_mps2), small),
+               (bundled, grid.box(cell), LeadBounds(-cell["lead_decel_mps2"], grid.lead_a_max_mps2),
+                BmcConfig(horizon_steps=250, paving_budget=0, use_z3=False, search_candidates=64, cem_rounds=4))]
+    mus = [MU, MU, cell["friction"], cell["friction"]]
+    quiet = [bmc.bmc(s, b, mu, lead=lb, config=c) for (s, b, lb, c), mu in zip(queries, mus, strict=True)]
+    assert [r.verdict for r in quiet] == [ProofVerdict.PROVED, ProofVerdict.REFUTED, ProofVerdict.UNKNOWN,
+                                          ProofVerdict.REFUTED]
+    assert quiet[3].method == "cem"
     clock = _SlowClock()
     monkeypatch.setattr(time, "perf_counter", clock)  # bmc, paving and z3work all read it
     bmc.clear_caches()
-    slow = [bmc.bmc(s, b, mu, lead=lb, config=c) for (s, b, lb, c), mu in zip(queries, [MU, MU, cell["friction"]],
-                                                                             strict=True)]
+    slow = [bmc.bmc(s, b, mu, lead=lb, config=c) for (s, b, lb, c), mu in zip(queries, mus, strict=True)]
     assert [_key(r) for r in slow] == [_key(r) for r in quiet]
 
 

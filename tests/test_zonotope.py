@@ -161,7 +161,7 @@ def test_there_are_spec_shapes_to_check() -> None:
 
 # ---------------------------------------------------------------- the relaxations, one by one
 
-def _holds(f: F.Form, eps: list[Fraction], x: Fraction) -> bool:
+def _holds(f: F.DenseForm, eps: list[Fraction], x: Fraction) -> bool:
     """x = c + g . eps + d for some |d| <= e (exact)."""
     lin = Fraction(f.c) + sum(Fraction(float(gj)) * ej for gj, ej in zip(f.g, eps, strict=True))
     return abs(x - lin) <= Fraction(f.e)
@@ -285,3 +285,58 @@ def test_the_zonotope_can_be_switched_off(always_brake) -> None:
 def test_a_bad_generator_count_is_refused(bad) -> None:
     with pytest.raises(InputError, match="zonotope_generators"):
         BmcConfig(zonotope_generators=bad)
+
+
+# ---------------------------------------------------------------- a learned policy in the loop
+
+@pytest.mark.parametrize("cage", [True, False], ids=["caged", "uncaged"])
+def test_with_the_policy_in_the_loop_every_successor_stays_in_the_zonotopes(bundled, cage: bool) -> None:
+    """shallow_ddpg_sc (seed 0) drives instead of the adversary: from sampled points of
+    each step's set, the policy's action (its network on the exact observation) lies in
+    the step's action enclosure, and the exact successor under it lies in the next set."""
+    from cageverify.analysis.reach import network as N
+    from cageverify.analysis.reach.zonotope import PolicyInLoop
+    from cageverify.analysis.step_graph import trace_observation
+    from cageverify.ops import ExactOps
+    from cageverify.sim.lead import LeadParams
+    from cageverify.sim.loop import RewardParams, closed_loop, observation
+    from cageverify.train.export import load_policy
+
+    class _Exact(ExactOps):
+        def posinf(self) -> float:
+            return float("inf")
+
+    root = Path(__file__).resolve().parents[1]
+    pol = load_policy(root / "training" / "runs" / "shallow_ddpg_sc" / "seed0" / "policy")
+    net = N.from_policy(pol)
+    loop = PolicyInLoop(net, trace_observation(Fraction(10)))
+    mu = Fraction(4, 5)
+    g = bmc.trace_step(bundled, mu, P, cage=cage)
+    rnd = random.Random(f"policy{cage}")
+    dirs = [tuple(1 if i == j else 0 for i in range(4)) for j in range(4)]
+    dirs += [tuple(rnd.randint(-3, 3) for _ in range(4)) for _ in range(8)]
+    checked = 0
+    for cell in CELLS[2:]:
+        zs = [initial_zonotope(cell)]
+        vals = []
+        for _ in range(30):
+            z, val = zonotope_step(g, zs[-1], INPUTS, 8, loop)
+            zs.append(z)
+            vals.append(val)
+        for k in range(0, 30, 3):
+            for _ in range(3):
+                x = _sample(rnd, zs[k])
+                if x is None:
+                    continue
+                obs = observation(_Exact(), *x, Fraction(10))
+                act = float(net.evaluate(np.array([[float(o) for o in obs]]))[0])
+                box = vals[k][g.inputs[4]]
+                assert box.lo - 1e-9 <= act <= box.hi + 1e-9, (k, act, box)
+                lead = Fraction(rnd.choice([-6, 2])) if rnd.random() < 1 / 3 else Fraction(rnd.randint(-600, 200), 100)
+                one = Fraction(1)
+                out = closed_loop(_Exact(), bundled, P, RewardParams(), *x, Fraction(act), lead, one, mu,
+                                  one if cage else Fraction(0), lead=LeadParams())
+                y = tuple(out[s] for s in ("gap_m", "v_host_mps", "a_host_mps2", "v_lead_mps"))
+                assert _inside(zs[k + 1], y, dirs), (k, [float(t) for t in y], zs[k + 1].box)
+                checked += 1
+    assert checked >= 20

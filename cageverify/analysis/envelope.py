@@ -159,10 +159,11 @@ class EnvelopeGrid:
                             half_widths=tuple(Fraction(x) for x in doc["half_widths"]))  # type: ignore[arg-type]
 
 
-#: the envelope's BMC defaults: small paving and z3 work budgets and 512 random adversaries
+#: the envelope's BMC defaults: small paving and z3 work budgets, 512 random adversaries, a
+#: cell refined into at most 4 zonotope runs
 #: per cell (the grid must fit in minutes; budgets count work, so the grid's verdicts are the
 #: same on any machine under any load)
-ENVELOPE_CONFIG = BmcConfig(z3_rlimit=15_000, paving_budget=6_000, search_candidates=512)
+ENVELOPE_CONFIG = BmcConfig(z3_rlimit=15_000, paving_budget=6_000, search_candidates=512, zonotope_runs=4)
 
 
 @dataclass(frozen=True)
@@ -474,8 +475,9 @@ def render_summary(result: EnvelopeResult) -> str:
     lines = [
         f"envelope of {result.spec_name}: {len(result.cells)} {cell_word}",
         f"horizon {n} steps ({n * dt:g} s), lead acceleration in [-decel, {_fmt(g.lead_a_max_mps2)}] m/s^2, "
-        f"per cell: {result.config.search_candidates} random adversaries, paving {result.config.paving_budget} boxes, "
-        f"z3 {result.config.z3_rlimit} resource units",
+        f"per cell: {result.config.search_candidates} random adversaries, {256 * result.config.cem_rounds} "
+        f"cross-entropy candidates, {result.config.zonotope_runs} zonotope runs, paving "
+        f"{result.config.paving_budget} boxes, z3 {result.config.z3_rlimit} resource units",
         "",
         f" {'mu':>5} {'decel':>6} {'proved':>7} {'refuted':>8} {'unknown':>8} {'error':>6}   earliest collision [s]",
     ]

@@ -24,7 +24,7 @@ from cageverify.graph import GraphNode, GraphRecorder, live_nodes
 from cageverify.ops import Z3Ops
 from cageverify.sim.dynamics import VehicleParams
 from cageverify.sim.lead import LeadParams
-from cageverify.sim.loop import RewardParams, closed_loop
+from cageverify.sim.loop import RewardParams, closed_loop, observation
 from cageverify.spec import CageSpec
 
 #: a node of the step graph: the recorder's node (rational constants, kind "r" or "b")
@@ -55,7 +55,7 @@ class StepGraph:
 #: file's hash or the spec's name), the vehicle parameters and the friction. Each graph
 #: carries its own derived tables (:attr:`StepGraph.memo`), so nothing derived from a graph
 #: is ever keyed by ``id()`` and outlives it.
-_GRAPHS: dict[tuple[str, str, Fraction], StepGraph] = {}
+_GRAPHS: dict[tuple[str, str, Fraction, bool], StepGraph] = {}
 GRAPH_CACHE_MAX = 64  # the most graphs kept (the oldest goes first)
 
 
@@ -64,14 +64,40 @@ def vehicle_key(params: VehicleParams) -> str:
     return json.dumps(params.to_json(), sort_keys=True)
 
 
-def trace_step(spec: CageSpec, friction: Fraction, params: VehicleParams) -> StepGraph:
-    """Record :func:`closed_loop` (cage on, scripted lead) at a fixed friction (memoised)."""
-    key = (spec.content_digest, vehicle_key(params), Fraction(friction))
+def trace_step(spec: CageSpec, friction: Fraction, params: VehicleParams, *, cage: bool = True) -> StepGraph:
+    """Record :func:`closed_loop` (cage on, or off with ``cage=False``; scripted lead) at a
+    fixed friction (memoised)."""
+    key = (spec.content_digest, vehicle_key(params), Fraction(friction), bool(cage))
     got = _GRAPHS.get(key)
     if got is None:
         while len(_GRAPHS) >= GRAPH_CACHE_MAX:  # drop the oldest (dicts keep insertion order)
             del _GRAPHS[next(iter(_GRAPHS))]
-        got = _GRAPHS[key] = _trace_step(spec, Fraction(friction), params)
+        got = _GRAPHS[key] = _trace_step(spec, Fraction(friction), params, cage)
+    return got
+
+
+#: the observation's outputs, in the order a policy reads them (cageverify.sim.loop.observation)
+OBSERVATION_OUTPUTS = ("v", "a", "v_rel", "th")
+
+
+def trace_observation(th_cap_s: Fraction) -> StepGraph:
+    """Record :func:`~cageverify.sim.loop.observation` (what a policy sees of a state:
+    speed, acceleration, closing speed, headway capped at ``th_cap_s``, clipped to the
+    observation box) as a graph over the inputs gap, v, a, v_lead, with the same tables
+    as a step's (positive denominators, guards); ``friction`` is unused (0)."""
+    key = ("observation", "", Fraction(th_cap_s), True)
+    got = _GRAPHS.get(key)
+    if got is None:
+        tr = GraphRecorder(exact=True)
+        ins = [tr.input() for _ in range(4)]
+        obs = observation(tr, ins[0], ins[1], ins[2], ins[3], Fraction(th_cap_s))
+        outputs = {k: int(x) for k, x in zip(OBSERVATION_OUTPUTS, obs, strict=True)}
+        order = tuple(sorted(live_nodes(tr.nodes, list(outputs.values()))))
+        nodes = tuple(tr.nodes)
+        positive = _positive_denominators(nodes, order, ins)
+        guards, depends = _segment_guards(nodes, order)
+        got = _GRAPHS[key] = StepGraph(nodes, tuple(ins), outputs, order, positive,
+                                       _quotient_bounds(nodes, order, positive), Fraction(0), guards, depends)
     return got
 
 
@@ -80,13 +106,13 @@ def clear_graph_cache() -> None:
     _GRAPHS.clear()
 
 
-def _trace_step(spec: CageSpec, friction: Fraction, params: VehicleParams) -> StepGraph:
+def _trace_step(spec: CageSpec, friction: Fraction, params: VehicleParams, cage: bool = True) -> StepGraph:
     tr = GraphRecorder(exact=True)
     ins = [tr.input() for _ in range(6)]
     gap, v, a, v_lead, action, a_lead = ins
     one = tr.const(Fraction(1))
     out = closed_loop(tr, spec, params, RewardParams(), gap, v, a, v_lead, action, a_lead,
-                      one, tr.const(friction), one, lead=LeadParams())
+                      one, tr.const(friction), one if cage else tr.const(Fraction(0)), lead=LeadParams())
     outputs = {k: int(out[LOOP_OUTPUT_KEYS[k]]) for k in STATE}
     order = tuple(sorted(live_nodes(tr.nodes, list(outputs.values()))))
     for i in order:

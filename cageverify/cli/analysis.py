@@ -58,6 +58,11 @@ def envelope(
                                                 "none). A verdict it cuts short is unknown and flagged not "
                                                 "reproducible.", min=0.01, max=1e6,
                                                 callback=refuse_non_finite)] = None,
+    policy: Annotated[Path | None, typer.Option("--policy", help="A shipped policy folder to put in the loop "
+                                                "instead of the adversarial policy (with --at; feed-forward "
+                                                "networks: the shallow actors).")] = None,
+    cage_on: Annotated[bool, typer.Option("--cage/--no-cage", help="With --policy: the cage on (default) or off.")
+                       ] = True,
     jobs: JobsOpt = 2,
     cache: Annotated[bool, typer.Option("--cache/--no-cache", help="Reuse a cached grid result.")] = True,
     standstill: Annotated[bool, typer.Option("--standstill/--no-standstill", help="After the grid, ask per friction "
@@ -90,6 +95,18 @@ def envelope(
                                     a_host_mps2=vals.get("a", (Fraction(0), Fraction(0))),
                                     gap_m=vals.get("gap"), time_headway_s=vals.get("th"))
             mu, decel = vals["mu"][0], vals["decel"][0]
+            if policy is not None:
+                from cageverify.analysis.bmc.policy import bmc_policy
+                from cageverify.analysis.reach.network import from_policy
+                from cageverify.train.export import load_policy
+
+                loaded = load_policy(policy)
+                from_policy(loaded, policy / "policy.json" if policy.is_dir() else policy)  # refused: the file named
+                res = bmc_policy(cages, box, mu, loaded, cage=cage_on,
+                                 lead=bmcmod.LeadBounds(a_min_mps2=-decel), config=cfg,
+                                 replay_dir=out_dir / "counterexample")
+                print(json.dumps(res.to_json(), indent=2) if json_out else bmcmod.render_result(res))
+                raise typer.Exit(exit_code([res.verdict]))
             res = bmcmod.bmc(cages, box, mu, lead=bmcmod.LeadBounds(a_min_mps2=-decel),
                              config=cfg, replay_dir=out_dir / "counterexample")
             if json_out:
@@ -98,6 +115,9 @@ def envelope(
                 print(bmcmod.render_result(res))
             verdicts = [res.verdict]
         else:
+            if policy is not None or not cage_on:
+                raise InputError(None, "--policy", "a policy in the loop (or --no-cage) is asked one --at cell at a "
+                                                   "time so far; the grid runs the adversarial policy with the cage on")
             base = envmod.ENVELOPE_CONFIG
             cfg = replace(base, horizon_steps=steps, z3_rlimit=base.z3_rlimit if z3_rlimit is None else z3_rlimit,
                           paving_budget=base.paving_budget if paving_budget is None else paving_budget,

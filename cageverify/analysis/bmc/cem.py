@@ -80,18 +80,23 @@ def _starts(box: InitialBox, u: np.ndarray) -> list[tuple[float, float, float, f
 
 
 def _simulate(env: Any, starts: list[tuple[float, float, float, float]], friction: float, lead: np.ndarray,
-              act: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+              act: np.ndarray, dt: float, policy: Any = None) -> tuple[np.ndarray, np.ndarray]:
     """Run every candidate to the horizon: its smallest time to collision and its collision
-    step (-1: none)."""
+    step (-1: none). With ``policy`` (observations -> actions) the policy drives, and
+    ``act`` receives the actions it took."""
     n = lead.shape[1]
     scns = [Scenario(name="cem", description="", duration_s=float(n * dt), friction=friction, gap_m=g,
                      v_host_mps=v, v_lead_mps=vl, a_host_mps2=a, profile="acceleration", times_s=(0.0,),
                      values=(0.0,)) for g, v, vl, a in starts]
     env.reset(None, scenarios=scns)
+    if policy is not None:
+        policy.reset()
     ttc = np.full(len(starts), np.inf)
     hit = np.full(len(starts), -1)
     for t in range(n):
         running = ~env.done
+        if policy is not None:
+            act[:, t] = np.clip(policy(env.observe()), -1.0, 1.0)
         _obs, _r, term, _tr, _info = env.step(act[:, t], lead_accel=lead[:, t])
         # the time to collision at the current speeds: what the search drives down (the plain
         # gap is smallest at the start for most candidates and so guides nothing)
@@ -105,10 +110,13 @@ def _simulate(env: Any, starts: list[tuple[float, float, float, float]], frictio
 
 def cem_falsify(spec: CageSpec, box: InitialBox, friction: Fraction, *, lead: LeadBounds | None = None,
                 params: VehicleParams | None = None, horizon_steps: int = 250, budget: CemBudget | None = None,
-                seed: int = 0) -> CemOutcome:
+                seed: int = 0, policy: Any = None, cage: bool = True) -> CemOutcome:
     """Search the box and both adversaries' sequences for a collision within the horizon
     by the cross-entropy method (module doc). The first round with a collision ends the
-    search and its earliest collision is returned."""
+    search and its earliest collision is returned. With ``policy`` (a batched policy:
+    observations -> actions, with ``reset``) the policy drives instead of the adversary
+    and only the start state and the lead are searched; the counterexample records the
+    actions it took. ``cage=False`` searches the loop without the cage."""
     b = budget or CemBudget()
     lb = lead or LeadBounds()
     p = params or VehicleParams()
@@ -121,7 +129,7 @@ def cem_falsify(spec: CageSpec, box: InitialBox, friction: Fraction, *, lead: Le
     mean = np.concatenate([np.full(4, 0.5), np.full(k, (a_min + a_max) / 2), np.full(k, 1.0)])
     std = np.concatenate([np.full(4, 0.5), np.full(k, (a_max - a_min) / 2), np.full(k, 1.0)])
     rng = np.random.default_rng(seed)
-    env = simulator(spec, p, m)
+    env = simulator(spec, p, m, cage=cage)
     stretch = np.minimum(np.arange(n) * k // max(n, 1), k - 1)  # the segment of each step
     best = np.inf
     for r in range(b.rounds):
@@ -131,8 +139,8 @@ def cem_falsify(spec: CageSpec, box: InitialBox, friction: Fraction, *, lead: Le
             x[:16] = np.concatenate([corners, np.full((16, k), a_min), np.ones((16, k))], axis=1)
         starts = _starts(box, x[:, :4])
         lead_seq = x[:, 4:4 + k][:, stretch]
-        act_seq = x[:, 4 + k:][:, stretch]
-        gaps, hit = _simulate(env, starts, float(friction), lead_seq, act_seq, dt)
+        act_seq = x[:, 4 + k:][:, stretch].copy()
+        gaps, hit = _simulate(env, starts, float(friction), lead_seq, act_seq, dt, policy)
         best = min(best, float(gaps.min()))
         found = [(int(hit[i]), i) for i in range(m) if hit[i] > 0]
         if found:
@@ -140,7 +148,8 @@ def cem_falsify(spec: CageSpec, box: InitialBox, friction: Fraction, *, lead: Le
             g, v, vl, a = starts[i]
             cex = Counterexample(g, v, vl, a, float(friction), tuple(float(z) for z in act_seq[i, :steps]),
                                  tuple(float(z) for z in lead_seq[i, :steps]),
-                                 f"cross-entropy search (seed {seed}, round {r + 1}, candidate {i})", dt)
+                                 f"cross-entropy search (seed {seed}, round {r + 1}, candidate {i}"
+                                 + (", the policy driving" if policy is not None else "") + ")", dt)
             return CemOutcome(cex, (r + 1) * m, best, r + 1)
         elite = x[np.argsort(gaps, kind="stable")[:b.elite]]
         mean = elite.mean(axis=0)

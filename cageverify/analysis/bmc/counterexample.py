@@ -139,7 +139,8 @@ class CounterexampleReplay:
                 "trace": self.trace}
 
 
-def certify_collision(spec: CageSpec, cex: Counterexample, params: VehicleParams | None = None) -> bool | None:
+def certify_collision(spec: CageSpec, cex: Counterexample, params: VehicleParams | None = None, *,
+                      cage: bool = True) -> bool | None:
     """Whether the *exact real-arithmetic* model collides under the counterexample's
     inputs (taken as the exact rationals of its floats): True if the exact re-simulation
     (:mod:`cageverify.analysis.certify`, exact rational affine forms over the same traced
@@ -148,7 +149,7 @@ def certify_collision(spec: CageSpec, cex: Counterexample, params: VehicleParams
     from cageverify.analysis.certify import certify_run
 
     p = params or VehicleParams()
-    g = trace_step(spec, check_friction(Fraction(cex.friction)), p)
+    g = trace_step(spec, check_friction(Fraction(cex.friction)), p, cage=cage)
     fast = certify_by_intervals(g, cex)
     if fast is not None:  # the float enclosures are sound too, and 100x faster; exact forms where they straddle
         return fast
@@ -175,10 +176,11 @@ def certify_by_intervals(g: StepGraph, cex: Counterexample) -> bool | None:
 
 
 def replay(spec: CageSpec, cex: Counterexample, *, params: VehicleParams | None = None,
-           trace_dir: str | Path | None = None, certify: bool = True) -> CounterexampleReplay:
+           trace_dir: str | Path | None = None, certify: bool = True, cage: bool = True) -> CounterexampleReplay:
     """Drive the counterexample through :func:`cageverify.sim.rollout.rollout` (cage on,
-    the recorded actions, the lead from the scenario). It must collide: one that does
-    not is an ERROR (a claimed counterexample that is not one), never a refutation."""
+    or off with ``cage=False``; the recorded actions, the lead from the scenario). It must
+    collide: one that does not is an ERROR (a claimed counterexample that is not one),
+    never a refutation."""
     from cageverify.sim.rollout import rollout
     from cageverify.sim.vector import SimConfig
 
@@ -191,10 +193,10 @@ def replay(spec: CageSpec, cex: Counterexample, *, params: VehicleParams | None 
     expected = np.asarray(cex.lead_accels_mps2, dtype=np.float64)
     if not np.array_equal(scn.lead_accel(float(p.dt_s)), expected):
         raise InternalError("the scenario does not reproduce the counterexample's lead accelerations")
-    rows = rollout(ReplayPolicy(cex.actions), scenarios=[scn], spec=spec, cage_enabled=True,
+    rows = rollout(ReplayPolicy(cex.actions), scenarios=[scn], spec=spec, cage_enabled=cage,
                    config=SimConfig(vehicle=p), trace_dir=trace_dir, trace_names=["replay"] if trace_dir else None)
     r = rows[0]
-    cert = certify_collision(spec, cex, p) if certify else None
+    cert = certify_collision(spec, cex, p, cage=cage) if certify else None
     if r.collided and cert is False:
         return CounterexampleReplay(ProofVerdict.ERROR, True, r.steps, r.min_gap_m, cert,
                             "internal error: the float64 simulator collides but the exact model provably does not",

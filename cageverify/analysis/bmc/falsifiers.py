@@ -23,7 +23,7 @@ from cageverify.spec import CageSpec
 
 #: simulators of the falsifiers, keyed by the cages' content (not the file's hash), the
 #: vehicle parameters and the batch width
-_SIMULATORS: dict[tuple[str, str, int], Any] = {}
+_SIMULATORS: dict[tuple[str, str, int, bool], Any] = {}
 SIMULATOR_CACHE_MAX = 64  # the most simulators kept (the oldest goes first)
 
 
@@ -32,16 +32,17 @@ def clear_simulator_cache() -> None:
     _SIMULATORS.clear()
 
 
-def simulator(spec: CageSpec, params: VehicleParams, n: int) -> Any:
-    """The batched simulator of ``n`` lanes for a spec and vehicle, memoised by their content."""
+def simulator(spec: CageSpec, params: VehicleParams, n: int, *, cage: bool = True) -> Any:
+    """The batched simulator of ``n`` lanes for a spec and vehicle (the cage on, or off),
+    memoised by their content."""
     from cageverify.sim.vector import SimConfig, VectorFollowing
 
-    key = (spec.content_digest, vehicle_key(params), n)
+    key = (spec.content_digest, vehicle_key(params), n, bool(cage))
     env = _SIMULATORS.get(key)
     if env is None:
         while len(_SIMULATORS) >= SIMULATOR_CACHE_MAX:
             del _SIMULATORS[next(iter(_SIMULATORS))]
-        env = VectorFollowing(n, spec, cage_enabled=True, config=SimConfig(vehicle=params))
+        env = VectorFollowing(n, spec, cage_enabled=cage, config=SimConfig(vehicle=params))
         _SIMULATORS[key] = env
     return env
 

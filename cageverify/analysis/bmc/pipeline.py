@@ -68,6 +68,9 @@ class BmcResult:
     reproducible: bool = True
     budget: Mapping[str, Any] = field(default_factory=dict)  # the work budgets it ran under
     work: Mapping[str, int] = field(default_factory=dict)  # the work it spent (boxes, z3 units)
+    #: the learned policy in the loop (its card's name and weights digest), None: any action
+    policy: Mapping[str, str] | None = None
+    cage: bool = True  # whether the cage was on
 
     @property
     def refutation_model(self) -> str | None:
@@ -89,8 +92,14 @@ class BmcResult:
         """What the verdict says, precisely."""
         n, t = self.horizon_steps, float(self.horizon_steps * self.dt_s)
         scope = ("every initial state in the box" if not self.box.is_point else "the initial state")
-        adv = (f"every action sequence in [-1, 1]^{n} and every lead acceleration sequence in "
-               f"[{self.lead.a_min_mps2}, {self.lead.a_max_mps2}]^{n} m/s^2 (friction-capped), mu = {self.friction}")
+        lead = (f"every lead acceleration sequence in [{self.lead.a_min_mps2}, {self.lead.a_max_mps2}]^{n} m/s^2 "
+                f"(friction-capped), mu = {self.friction}")
+        cage = "" if self.cage else " with the cage off"
+        if self.policy is None:
+            adv = f"every action sequence in [-1, 1]^{n} and {lead}{cage}"
+        else:
+            adv = (f"the policy {self.policy['name']} driving (its network in exact arithmetic){cage} and "
+                   f"{lead}")
         if self.verdict is ProofVerdict.PROVED:
             tail = (" Both vehicles are also proved stopped at step N." if self.stopped_at_horizon
                     else " Nothing is claimed past step N.")
@@ -99,10 +108,12 @@ class BmcResult:
         if self.verdict is ProofVerdict.REFUTED:
             cex = self.counterexample
             assert cex is not None
+            who = "adversary sequences" if self.policy is None else \
+                f"a lead sequence that, with the policy {self.policy['name']} driving (its actions replayed),"
             if self.refutation_model == "exact":
-                return (f"refuted: a state in the box and adversary sequences that collide after {cex.steps} steps, "
+                return (f"refuted: a state in the box and {who} collide after {cex.steps} steps, "
                         f"in the float64 simulator and (certified) in the exact real-arithmetic model.")
-            return (f"refuted in the float64 simulator only: a state in the box and adversary sequences that "
+            return (f"refuted in the float64 simulator only: a state in the box and {who} "
                     f"collide there after {cex.steps} steps; whether the exact real-arithmetic model (the one "
                     f"proofs are about) collides too is undecided.")
         if self.verdict is ProofVerdict.UNKNOWN:
@@ -118,6 +129,7 @@ class BmcResult:
             "seconds": round(self.seconds, 4), "stopped_at_horizon": self.stopped_at_horizon,
             "refutation_model": self.refutation_model, "reproducible": self.reproducible,
             "budget": dict(self.budget), "work": dict(self.work),
+            "policy": None if self.policy is None else dict(self.policy), "cage": self.cage,
             "statement": self.statement, "stats": dict(self.stats),
             "counterexample": None if self.counterexample is None else self.counterexample.to_json(),
             "replay": None if self.replay is None else self.replay.to_json(),
@@ -183,16 +195,24 @@ def bmc(spec: CageSpec, box: InitialBox, friction: object, *, lead: LeadBounds |
     if k_iv >= n:
         return done(ProofVerdict.PROVED, proved=n, method="intervals", stopped=False if lb.a_max_mps2 > 0 else None)
     zono_note = ""
-    if cfg.zonotope_runs > 0:  # relational, and cheap: before the search and the paving
-        zp = reach.prove(ts.graph, box, ts.input_enclosure, n, generators=cfg.zonotope_generators,
-                         cells=cfg.zonotope_runs)
-        work["zonotope_runs"] = zp.runs
+    zono_runs = 0
+
+    def zonotope(cells: int) -> BmcResult | None:
+        nonlocal k_iv, zono_note, zono_runs
+        zp = reach.prove(ts.graph, box, ts.input_enclosure, n, generators=cfg.zonotope_generators, cells=cells)
+        zono_runs += zp.runs
+        work["zonotope_runs"] = zono_runs
         zono_stats["zonotope"] = zp.to_json()
         if zp.proved:
-            return done(ProofVerdict.PROVED, proved=n, method="zonotope",
-                        stopped=False if lb.a_max_mps2 > 0 else None)
+            return done(ProofVerdict.PROVED, proved=n, method="zonotope", stopped=False if lb.a_max_mps2 > 0 else None)
         k_iv = max(k_iv, zp.proved_steps)
         zono_note = f"; zonotope: {zp.reason}"
+        return None
+
+    if cfg.zonotope_runs > 0:  # one run, relational and cheap: before the searches
+        got_z = zonotope(1)
+        if got_z is not None:
+            return got_z
     if cfg.falsify and cfg.search_candidates > 0:
         cex = search_falsify(spec, box, mu, lead=lb, params=p, horizon_steps=n, candidates=cfg.search_candidates,
                              seed=query_seed(spec, box, mu, lb))
@@ -212,6 +232,10 @@ def bmc(spec: CageSpec, box: InitialBox, friction: object, *, lead: LeadBounds |
                 return done(ProofVerdict.REFUTED, proved=0, method="cem", cex=got.counterexample, rep=rep)
             return done(ProofVerdict.ERROR, proved=0, method="cem", cex=got.counterexample, rep=rep,
                         reason=f"the cross-entropy search's collision does not replay: {rep.reason}")
+    if cfg.zonotope_runs > 1 and not box.is_point:  # the cell refined, after the searches found nothing
+        got_z = zonotope(cfg.zonotope_runs - 1)
+        if got_z is not None:
+            return got_z
     paving_note = ""
     if cfg.paving_budget > 0:
         pav = paving.prove(ts.graph, box, ts.input_enclosure, n, budget=cfg.paving_budget, guard_deadline=guard)

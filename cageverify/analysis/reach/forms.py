@@ -1,6 +1,6 @@
 """Affine forms over a fixed table of noise symbols, in floats rounded outward.
 
-A :class:`Form` is ``c + g . eps + [-e, e]``: a float centre ``c``, a dense vector
+A :class:`DenseForm` is ``c + g . eps + [-e, e]``: a float centre ``c``, a dense vector
 ``g`` of float coefficients over the symbols eps_j in [-1, 1] (one table per step, so
 every form of a step has the same length) and an independent remainder ``e >= 0``.
 It stands for one real quantity: for the true values of the symbols there is a value
@@ -41,7 +41,7 @@ def up(x: float) -> float:
     return x * _INFLATE + TINY if x == x else _INF
 
 
-class Form:
+class DenseForm:
     """An affine form ``c + g . eps + [-e, e]`` (see the module docstring)."""
 
     __slots__ = ("_l1", "c", "e", "g")
@@ -81,39 +81,39 @@ def zeros(m: int) -> np.ndarray:
     return np.zeros(m, dtype=float)
 
 
-def unbounded(m: int) -> Form:
-    return Form(0.0, zeros(m), _INF)
+def unbounded(m: int) -> DenseForm:
+    return DenseForm(0.0, zeros(m), _INF)
 
 
-def const(x: Fraction, m: int) -> Form:
+def const(x: Fraction, m: int) -> DenseForm:
     """The rational x (its float and the conversion error)."""
     lo, hi = const_bounds(x)
     if lo == hi:
-        return Form(lo, zeros(m), 0.0)
+        return DenseForm(lo, zeros(m), 0.0)
     if not (math.isfinite(lo) and math.isfinite(hi)):
         return unbounded(m)
     c = lo / 2 + hi / 2
-    return Form(c, zeros(m), up(max(hi - c, c - lo)))
+    return DenseForm(c, zeros(m), up(max(hi - c, c - lo)))
 
 
-def point(x: float, m: int) -> Form:
-    return Form(float(x), zeros(m), 0.0) if math.isfinite(x) else unbounded(m)
+def point(x: float, m: int) -> DenseForm:
+    return DenseForm(float(x), zeros(m), 0.0) if math.isfinite(x) else unbounded(m)
 
 
-def symbol(iv: Interval, col: int, m: int) -> Form:
+def symbol(iv: Interval, col: int, m: int) -> DenseForm:
     """A quantity known only to lie in ``iv``: its midpoint plus a fresh symbol (column ``col``)."""
     if iv.lo == iv.hi and math.isfinite(iv.lo):
-        return Form(iv.lo, zeros(m), 0.0)
+        return DenseForm(iv.lo, zeros(m), 0.0)
     if not iv.finite:
         return unbounded(m)
     c = iv.lo / 2 + iv.hi / 2
     r = round_up(max(round_up(iv.hi - c), round_up(c - iv.lo)))
     g = zeros(m)
     g[col] = r
-    return Form(c, g, 0.0)
+    return DenseForm(c, g, 0.0)
 
 
-def lin(terms: list[tuple[float, Form]], b: float = 0.0) -> Form:
+def lin(terms: list[tuple[float, DenseForm]], b: float = 0.0) -> DenseForm:
     """sum k_i f_i + b for float k_i and b, with every rounding error in the remainder.
 
     Computed left to right: each of the n + 1 terms takes part in at most n + 1 float
@@ -144,7 +144,7 @@ def lin(terms: list[tuple[float, Form]], b: float = 0.0) -> Form:
     n = 2 * len(terms) + 2
     gamma = n * U / (1 - n * U)
     err = gamma * up(mag_c) + gamma * up(mag_g) + n * (m + 1) * TINY * 2
-    out = Form(c, g, up(up(e) + up(err)))
+    out = DenseForm(c, g, up(up(e) + up(err)))
     if not (mag_c < _INF and mag_g < _INF and out.finite):  # an unbounded or undefined operand or result
         return unbounded(m)
     return out
@@ -162,7 +162,7 @@ def _bounds_of(x: Fraction) -> tuple[float, float]:
     return got
 
 
-def scale(f: Form, x: Fraction) -> Form:
+def scale(f: DenseForm, x: Fraction) -> DenseForm:
     """f times the rational x (x's conversion error included)."""
     lo, hi = _bounds_of(x)
     if not (math.isfinite(lo) and math.isfinite(hi)):
@@ -177,7 +177,7 @@ def scale(f: Form, x: Fraction) -> Form:
     return out
 
 
-def plus_symbol(f: Form, err: Interval, col: int) -> Form:
+def plus_symbol(f: DenseForm, err: Interval, col: int) -> DenseForm:
     """f + d for a d known only to lie in ``err``: the midpoint into the centre, the
     radius onto a fresh symbol (column ``col``)."""
     m = f.g.shape[0]
@@ -192,14 +192,14 @@ def plus_symbol(f: Form, err: Interval, col: int) -> Form:
         raise InternalError(f"symbol {col} is not fresh")
     g = base.g.copy()  # the vector may be shared with an operand: never change one in place
     g[col] = r
-    return Form(base.c, g, base.e)
+    return DenseForm(base.c, g, base.e)
 
 
 def _pt(x: float) -> Interval:
     return Interval(x, x)
 
 
-def square(x: Form, xb: Interval, col: int) -> Form:
+def square(x: DenseForm, xb: Interval, col: int) -> DenseForm:
     """x * x for x in ``xb``: the chord slope s = l + u and x^2 - s x (convex) bounded
     over [l, u] (its minimum at s / 2, its maximum at an end)."""
     m = x.g.shape[0]
@@ -219,7 +219,7 @@ def square(x: Form, xb: Interval, col: int) -> Form:
     return plus_symbol(lin([(s, x)]), Interval(bottom, top), col)
 
 
-def reciprocal(y: Form, yb: Interval, col: int) -> Form | None:
+def reciprocal(y: DenseForm, yb: Interval, col: int) -> DenseForm | None:
     """1 / y for y in ``yb`` with 0 < l or u < 0 (None otherwise): the chord slope
     s = -1 / (l u), and 1/y - s y (convex on a side of 0) bounded by its values at the
     ends (above) and by its tangent at the clamped minimiser (below)."""
@@ -254,7 +254,7 @@ def reciprocal(y: Form, yb: Interval, col: int) -> Form | None:
     return out if sign > 0 else lin([(-1.0, out)])
 
 
-def product(x: Form, xb: Interval, y: Form, yb: Interval, col: int) -> Form:
+def product(x: DenseForm, xb: Interval, y: DenseForm, yb: Interval, col: int) -> DenseForm:
     """x * y = cx y + cy x + (x - cx)(y - cy) - cx cy, the last two bounded over the
     enclosures (affine arithmetic's product)."""
     m = x.g.shape[0]
@@ -267,7 +267,7 @@ def product(x: Form, xb: Interval, y: Form, yb: Interval, col: int) -> Form:
     return plus_symbol(lin([(cx, y), (cy, x)]), rest, col)
 
 
-def relu_of(d: Form, db: Interval, col: int) -> Form:
+def relu_of(d: DenseForm, db: Interval, col: int) -> DenseForm:
     """max(d, 0) for d in ``db`` with l < 0 < u: lambda d + [0, t], lambda = u / (u - l)
     and t bounding max(d, 0) - lambda d over [l, u] for that float lambda."""
     m = d.g.shape[0]
@@ -280,7 +280,7 @@ def relu_of(d: Form, db: Interval, col: int) -> Form:
     return plus_symbol(lin([(lam, d)]), Interval(0.0, t), col)
 
 
-def choice(a: Form, b: Form, diff: Interval, col: int) -> Form:
+def choice(a: DenseForm, b: DenseForm, diff: Interval, col: int) -> DenseForm:
     """One of a and b, which one unknown: (a + b) / 2 + (a - b) / 2 * (+-1), with
     a - b in ``diff``."""
     m = a.g.shape[0]
@@ -290,11 +290,11 @@ def choice(a: Form, b: Form, diff: Interval, col: int) -> Form:
     return plus_symbol(lin([(0.5, a), (0.5, b)]), Interval(-t, t), col)
 
 
-__all__ = ["Form", "U", "choice", "const", "lin", "plus_symbol", "point", "product", "reciprocal", "relu_of",
+__all__ = ["DenseForm", "U", "choice", "const", "lin", "plus_symbol", "point", "product", "reciprocal", "relu_of",
            "scale", "square", "symbol", "unbounded", "up", "zeros"]
 
 
-def lower_given(f: Form, d: Form) -> float:
+def lower_given(f: DenseForm, d: DenseForm) -> float:
     """A lower bound of f over the points where d >= 0 (one linear constraint): the best
     of the Lagrangian bounds min over the box of f - alpha d, alpha >= 0 (the dual of the
     one-constraint LP; its optimum lies at 0 or where alpha g_d meets g_f in a symbol),
@@ -322,3 +322,51 @@ def lower_given(f: Form, d: Form) -> float:
     slack = up(4 * (m + 4) * U * mag + 4 * (m + 4) * TINY)
     out = value - slack
     return round_down(out) if math.isfinite(out) else -_INF
+
+
+#: glibc's tanh is within 1 ulp of the true value (its manual's table); the bounds below
+#: step 4 ulps outward, and the relaxation's extreme points carry an explicit slack
+_TANH_ULPS = 4
+_TANH_SLACK = 1e-12
+
+
+def _tanh_bounds(x: float) -> tuple[float, float]:
+    t = math.tanh(x)
+    lo = hi = t
+    for _ in range(_TANH_ULPS):
+        lo, hi = math.nextafter(lo, -_INF), math.nextafter(hi, _INF)
+    return max(lo, -1.0), min(hi, 1.0)
+
+
+def tanh_interval(xb: Interval) -> Interval:
+    """tanh over an enclosure (monotone: its ends), within [-1, 1]."""
+    lo = -1.0 if xb.lo == -_INF else _tanh_bounds(xb.lo)[0]
+    hi = 1.0 if xb.hi == _INF else _tanh_bounds(xb.hi)[1]
+    return Interval(lo, hi)
+
+
+def tanh_of(x: DenseForm, xb: Interval, col: int) -> DenseForm:
+    """tanh(x) for x in ``xb``: the chord slope s and tanh(x) - s x bounded by its values at
+    the ends and at its stationary points +-atanh(sqrt(1 - s)) (where sech^2 = s) inside
+    [l, u], each tanh value bounded in ulps, the stationary points' float error covered by
+    a slack (tanh(x) - s x is flat there: the error is second order)."""
+    m = x.g.shape[0]
+    if not xb.finite or xb.hi - xb.lo > 1e6:
+        return symbol(tanh_interval(xb), col, m)
+    lo, hi = xb.lo, xb.hi
+    if lo == hi:
+        return symbol(tanh_interval(xb), col, m)
+    s = (math.tanh(hi) - math.tanh(lo)) / (hi - lo)
+    s = min(max(s, 0.0), 1.0)
+    pts = [lo, hi]
+    if 0.0 < s < 1.0:
+        c = math.atanh(math.sqrt(1.0 - s))
+        pts += [p for p in (c, -c) if lo < p < hi]
+    vals_lo, vals_hi = [], []
+    for p in pts:
+        tl, th = _tanh_bounds(p)
+        sp = _pt(s) * _pt(p)
+        vals_lo.append((_pt(tl) - sp).lo)
+        vals_hi.append((_pt(th) - sp).hi)
+    err = Interval(round_down(min(vals_lo) - _TANH_SLACK), round_up(max(vals_hi) + _TANH_SLACK))
+    return plus_symbol(lin([(s, x)]), err, col)

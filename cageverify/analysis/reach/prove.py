@@ -20,6 +20,7 @@ from cageverify.analysis.interval import Interval
 from cageverify.analysis.query import InitialBox
 from cageverify.analysis.reach.zonotope import (
     INITIAL_SYMBOLS,
+    PolicyInLoop,
     Zonotope,
     initial_zonotope,
     zonotope_step,
@@ -40,11 +41,12 @@ class ReachRun:
 
 
 def reach(graph: StepGraph, box: InitialBox, inputs: Mapping[str, Interval], horizon_steps: int, *,
-          generators: int = DEFAULT_GENERATORS) -> ReachRun:
-    """Map ``box`` through up to ``horizon_steps`` steps; stop where gap > 0 is not proved."""
+          generators: int = DEFAULT_GENERATORS, policy: PolicyInLoop | None = None) -> ReachRun:
+    """Map ``box`` through up to ``horizon_steps`` steps; stop where gap > 0 is not proved.
+    With ``policy`` the action is the policy's (its network over the observation)."""
     z = initial_zonotope(box)
     for k in range(1, horizon_steps + 1):
-        z, _ = zonotope_step(graph, z, inputs, generators)
+        z, _ = zonotope_step(graph, z, inputs, generators, policy)
         if not z.box[0].lo > 0:
             return ReachRun(k - 1, z, k)
     return ReachRun(horizon_steps, z, horizon_steps)
@@ -105,7 +107,8 @@ class ReachProof:
 
 
 def prove(graph: StepGraph, box: InitialBox, inputs: Mapping[str, Interval], horizon_steps: int, *,
-          generators: int = DEFAULT_GENERATORS, cells: int = DEFAULT_CELLS) -> ReachProof:
+          generators: int = DEFAULT_GENERATORS, cells: int = DEFAULT_CELLS,
+          policy: PolicyInLoop | None = None) -> ReachProof:
     """Prove gap > 0 at steps 1..N for every state of ``box`` (refining it), within
     ``cells`` runs. Deterministic: the order of the work is fixed by the box alone."""
     todo: list[tuple[InitialBox, int]] = [(box, 0)]  # (cell, steps its parent proved)
@@ -118,7 +121,7 @@ def prove(graph: StepGraph, box: InitialBox, inputs: Mapping[str, Interval], hor
         if runs >= cells:
             left.append((cell, _))
             continue
-        run = reach(graph, cell, inputs, horizon_steps, generators=generators)
+        run = reach(graph, cell, inputs, horizon_steps, generators=generators, policy=policy)
         runs += 1
         if run.proved_steps >= horizon_steps:
             proved.append(cell)

@@ -27,8 +27,9 @@ from cageverify.analysis.enclosure import conditional_branches, interval_apply
 from cageverify.analysis.interval import Interval, decide_comparison, iv_div, meet
 from cageverify.analysis.query import INPUTS, STATE, InitialBox
 from cageverify.analysis.reach import forms as F
-from cageverify.analysis.reach.forms import Form
-from cageverify.analysis.step_graph import StepGraph
+from cageverify.analysis.reach.forms import DenseForm
+from cageverify.analysis.reach.network import FeedForward, forms_through
+from cageverify.analysis.step_graph import OBSERVATION_OUTPUTS, StepGraph
 from cageverify.errors import InternalError
 from cageverify.graph import BOOLEAN_OPS, three_valued
 
@@ -47,7 +48,7 @@ class Zonotope:
     r: np.ndarray  # (4,) >= 0
     box: tuple[Interval, ...]  # (4,) in STATE order
 
-    def forms(self, m: int) -> list[Form]:
+    def forms(self, m: int) -> list[DenseForm]:
         """The state variables as forms over a table of m >= k + 4 symbols: the
         generators, then one symbol per remainder."""
         k = self.G.shape[1]
@@ -56,7 +57,7 @@ class Zonotope:
             g = F.zeros(m)
             g[:k] = self.G[i]
             g[k + i] = self.r[i]
-            out.append(Form(float(self.c[i]), g, 0.0))
+            out.append(DenseForm(float(self.c[i]), g, 0.0))
         return out
 
     def sensitivity(self, var: str = "gap") -> dict[str, float]:
@@ -113,7 +114,7 @@ class _Plan:
     fresh: int  # columns for non-linear nodes
     consts: Mapping[int, Fraction | bool]
     #: the constants' forms per symbol-table size (forms are never changed once made)
-    forms: dict[int, dict[int, tuple[Form, Interval]]] = field(default_factory=dict)
+    forms: dict[int, dict[int, tuple[DenseForm, Interval]]] = field(default_factory=dict)
 
 
 def _plan(graph: StepGraph) -> _Plan:
@@ -137,15 +138,15 @@ class _Step:
 
     def __init__(self, graph: StepGraph, m: int, col: int) -> None:
         self.g, self.m, self.col = graph, m, col
-        self.form: dict[int, Form] = {}
+        self.form: dict[int, DenseForm] = {}
         self.val: dict[int, Any] = {}  # Interval for a real node, True/False/None for a boolean
-        self.cons: list[Form] = []
+        self.cons: list[DenseForm] = []
 
-    def facts(self, ts: list[Form]) -> None:
+    def facts(self, ts: list[DenseForm]) -> None:
         """Linear facts (forms >= 0) that hold on every point of the piece, kept for bounds."""
         self.cons.extend(t for t in ts if t.finite)
 
-    def bounds_of(self, f: Form) -> Interval:
+    def bounds_of(self, f: DenseForm) -> Interval:
         b = f.bounds()
         for d in self.cons:
             lo, hi = F.lower_given(f, d), -F.lower_given(F.lin([(-1.0, f)]), d)
@@ -162,7 +163,7 @@ class _Step:
         self.col += 1
         return c
 
-    def set(self, i: int, f: Form, extra: Interval | None = None) -> None:
+    def set(self, i: int, f: DenseForm, extra: Interval | None = None) -> None:
         b = f.bounds()
         if extra is not None:
             got = meet(b, extra.lo, extra.hi)
@@ -179,7 +180,7 @@ class _Step:
             x = n.args[1] if self.val[n.args[0]] is True else n.args[2]
         return x
 
-    def margin(self, x: int, y: int) -> Form:
+    def margin(self, x: int, y: int) -> DenseForm:
         """A form t with x <= y exactly where t >= 0: y - x, or for a quotient against a
         constant (the cage's TH and TTC guards) K den - num or num - K den (den > 0)."""
         nodes = self.g.nodes
@@ -195,7 +196,7 @@ class _Step:
             return F.lin([(-1.0, t)]) if q_left else t
         return F.lin([(1.0, self.form[y]), (-1.0, self.form[x])])
 
-    def compare(self, op: str, x: int, y: int) -> tuple[bool | None, Form | None]:
+    def compare(self, op: str, x: int, y: int) -> tuple[bool | None, DenseForm | None]:
         """x < y (``lt``) or x <= y (``le``) decided, else None with the margin form."""
         got = decide_comparison(op, self.val[x], self.val[y])
         if got is not None:
@@ -319,11 +320,21 @@ def _recip_bounds(y: Interval) -> tuple[float, float]:
     return r.lo, r.hi
 
 
-def _start(graph: StepGraph, z: Zonotope, inputs: Mapping[str, Interval]) -> _Step:
+@dataclass(frozen=True)
+class PolicyInLoop:
+    """A learned policy in the loop instead of the adversary: its network over the
+    traced observation of the pre-step state (:func:`~cageverify.analysis.step_graph.trace_observation`)."""
+
+    network: FeedForward
+    observation: StepGraph
+
+    def columns(self) -> int:
+        return _plan(self.observation).fresh + self.network.units
+
+
+def _fill(st: _Step, graph: StepGraph, m: int) -> None:
+    """The graph's constants into a step (their forms made once per table size)."""
     plan = _plan(graph)
-    k = z.G.shape[1]
-    m = k + len(STATE) + len(INPUTS) + plan.fresh
-    st = _Step(graph, m, k + len(STATE) + len(INPUTS))
     cf = plan.forms.get(m)
     if cf is None:
         cf = plan.forms[m] = {i: (F.const(v, m), Interval.of(v)) for i, v in plan.consts.items()
@@ -333,14 +344,37 @@ def _start(graph: StepGraph, z: Zonotope, inputs: Mapping[str, Interval]) -> _St
             st.val[i] = v
         else:
             st.form[i], st.val[i] = cf[i]
-    for s, i, f in zip(STATE, graph.inputs, z.forms(m), strict=False):
+
+
+def _start(graph: StepGraph, z: Zonotope, inputs: Mapping[str, Interval], policy: PolicyInLoop | None = None
+           ) -> _Step:
+    plan = _plan(graph)
+    k = z.G.shape[1]
+    m = k + len(STATE) + len(INPUTS) + plan.fresh + (policy.columns() if policy is not None else 0)
+    st = _Step(graph, m, k + len(STATE) + len(INPUTS))
+    _fill(st, graph, m)
+    state = z.forms(m)
+    for s, i, f in zip(STATE, graph.inputs, state, strict=False):
         st.set(i, f, z.box[STATE.index(s)])
     for j, u in enumerate(INPUTS):
-        st.set(graph.inputs[len(STATE) + j], F.symbol(inputs[u], k + len(STATE) + j, m), inputs[u])
+        node = graph.inputs[len(STATE) + j]
+        if u == "action" and policy is not None:
+            obs = _Step(policy.observation, m, st.col)
+            _fill(obs, policy.observation, m)
+            for s, i, f in zip(STATE, policy.observation.inputs, state, strict=True):
+                obs.set(i, f, z.box[STATE.index(s)])
+            obs.run()
+            outs = [policy.observation.outputs[o] for o in OBSERVATION_OUTPUTS]
+            act, act_box = forms_through(policy.network, [obs.form[o] for o in outs], [obs.val[o] for o in outs],
+                                         obs.column)
+            st.col = obs.col
+            st.set(node, act, act_box)
+        else:
+            st.set(node, F.symbol(inputs[u], k + len(STATE) + j, m), inputs[u])
     return st
 
 
-def _outputs(graph: StepGraph, st: _Step) -> list[Form]:
+def _outputs(graph: StepGraph, st: _Step) -> list[DenseForm]:
     return [st.form[graph.outputs[s]] for s in STATE]
 
 
@@ -350,11 +384,11 @@ def _finish(graph: StepGraph, st: _Step, generators: int) -> Zonotope:
                   tuple(st.val[graph.outputs[s]] for s in STATE), generators)
 
 
-def zonotope_step(graph: StepGraph, z: Zonotope, inputs: Mapping[str, Interval], generators: int
-                  ) -> tuple[Zonotope, dict[int, Any]]:
-    """The states one step after ``z`` for inputs in the given intervals, in one piece
-    (every undecided decision relaxed), reduced to at most ``generators`` generators;
-    and every node's enclosure (or decision)."""
-    st = _start(graph, z, inputs)
+def zonotope_step(graph: StepGraph, z: Zonotope, inputs: Mapping[str, Interval], generators: int,
+                  policy: PolicyInLoop | None = None) -> tuple[Zonotope, dict[int, Any]]:
+    """The states one step after ``z`` for inputs in the given intervals (the action, with
+    ``policy``, the policy's output instead), every undecided decision relaxed, reduced to
+    at most ``generators`` generators; and every node's enclosure (or decision)."""
+    st = _start(graph, z, inputs, policy)
     st.run()
     return _finish(graph, st, generators), st.val
