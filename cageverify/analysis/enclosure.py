@@ -98,7 +98,7 @@ class AffineForm:
 _SCALES: dict[Fraction, tuple[float, float]] = {}
 
 
-def _interval_apply(n: StepNode, v: Sequence[Any]) -> Any:
+def interval_apply(n: StepNode, v: Sequence[Any]) -> Any:
     """One node by plain interval arithmetic (booleans: True/False/None)."""
     op = n.op
     if op == "const":
@@ -173,7 +173,7 @@ def _eval_refined(g: StepGraph, i: int, env: Mapping[int, Interval], base: Mappi
             if j in g.guards and ev(n.args[0]) is None:
                 got = _guarded_where(g, j, {**env}, {**base, **memo})
             else:
-                got = _interval_apply(n, [ev(a) for a in n.args])
+                got = interval_apply(n, [ev(a) for a in n.args])
             memo[j] = got
         return got
 
@@ -422,21 +422,6 @@ def affine_eval(graph: StepGraph, inputs: Sequence[Interval]) -> dict[int, Any]:
     return out
 
 
-def interval_apply(n: StepNode, v: Sequence[Any]) -> Any:
-    """One node by plain interval arithmetic over its arguments' enclosures."""
-    return _interval_apply(n, v)
-
-
-def guarded_where_interval(g: StepGraph, i: int, base: Mapping[int, Any]) -> Interval:
-    """A cage segment's where-node enclosed branch by branch under its guard."""
-    return _guarded_where(g, i, {}, base)
-
-
-def relational_where_interval(g: StepGraph, i: int, base: Mapping[int, Any]) -> Interval:
-    """where(x < y, ..) of two variables enclosed branch by branch, each narrowed."""
-    return _relational_where(g, i, base)
-
-
 def _assume(g: StepGraph, env: dict[int, Interval], base: Mapping[int, Any], c: int, holds: bool) -> bool:
     """Narrow ``env`` to the points where boolean node c is ``holds`` (HC4 through the
     comparison, backwards into what its sides are computed from). False: no such point."""
@@ -506,7 +491,7 @@ def _refined_within(g: StepGraph, i: int, env: Mapping[int, Interval], base: Map
         if isinstance(old, bool):
             got: Any = old  # decided on every point, so on these
         else:
-            got = _interval_apply(nd, [ev(a) for a in nd.args])
+            got = interval_apply(nd, [ev(a) for a in nd.args])
             if isinstance(old, Interval) and isinstance(got, Interval):
                 got = meet(got, old.lo, old.hi)
                 if got is None:

@@ -37,7 +37,6 @@ class ReachRun:
 
     proved_steps: int  # gap > 0 proved at steps 1..proved_steps
     last: Zonotope  # the set where it failed, or at the horizon
-    steps: int  # work: steps mapped
 
 
 def reach(graph: StepGraph, box: InitialBox, inputs: Mapping[str, Interval], horizon_steps: int, *,
@@ -48,8 +47,8 @@ def reach(graph: StepGraph, box: InitialBox, inputs: Mapping[str, Interval], hor
     for k in range(1, horizon_steps + 1):
         z, _ = zonotope_step(graph, z, inputs, generators, policy)
         if not z.box[0].lo > 0:
-            return ReachRun(k - 1, z, k)
-    return ReachRun(horizon_steps, z, horizon_steps)
+            return ReachRun(k - 1, z)
+    return ReachRun(horizon_steps, z)
 
 
 _FIELDS = {"v_host_mps": "v_host_mps", "closing_mps": "closing_mps", "a_host_mps2": "a_host_mps2"}
