@@ -22,7 +22,7 @@ from typing import Any
 
 import pytest
 
-from cageverify.campaign import shards
+from cageverify import shards
 from cageverify.errors import InputError
 from cageverify.train import config as cfgmod
 from tests.conftest import REPO, run_cli, stderr_lines
@@ -245,7 +245,7 @@ def _run_in_subprocess(out: Path, timeout_s: float = 60) -> subprocess.Completed
     script = textwrap.dedent(f"""
         import sys
         sys.path.insert(0, {str(REPO)!r})
-        from cageverify.campaign import shards
+        from cageverify import shards
         from cageverify.errors import InputError
         from tests.test_atomic_outputs import _plan
         try:

@@ -314,3 +314,17 @@ def test_stopping_candidate_is_refuted_where_a_host_at_rest_creeps(full_brake: s
                                                    a_host_mps2=(Fraction(-20), Fraction(4))))
     assert r.verdict is ProofVerdict.REFUTED and r.counterexample is not None
     assert Fraction(r.counterexample["v"]) == 0 and Fraction(r.counterexample["a"]) > 0
+
+
+def test_stopping_candidate_counts_a_host_at_rest_that_the_lag_moves_off(always_brake: specmod.CageSpec) -> None:
+    """At rest, the lag still holding a > mu g dt / t_l (1.962 m/s^2 at mu 0.8) moves a fully
+    braking host off: the candidate must count its stopping distance there (an earlier
+    version took V = 0 at rest, and z3 refuted it for a cage that always brakes at
+    a = 3.489). By hand, the exact step under full braking: a' = 0.8 a - 0.2 (mu g + ...)."""
+    cand = bmc.stopping_candidate(MU, margin_m=Fraction(1, 2))
+    ex = ExactOps()
+    gap, vl = Fraction(5, 8), Fraction(0)
+    for a, moves in ((Fraction(3489, 1000), True), (Fraction(19, 10), False), (Fraction(0), False)):
+        nxt = exact_step(always_brake, (gap, Fraction(0), a, vl), Fraction(0), Fraction(0))
+        assert (nxt[1] > 0) is moves  # the threshold is where the host really moves off
+        assert bool(cand.holds(ex, gap, Fraction(0), a, vl)) is (not moves)  # V > 0 needs more than the margin

@@ -9,7 +9,8 @@ from typing import Any
 
 import pytest
 
-from cageverify.campaign import naturalistic, policies, shards
+from cageverify import shards
+from cageverify.campaign import naturalistic, policies
 from cageverify.errors import InputError
 from cageverify.paper import PAPER_TABLE3
 from cageverify.spec import resolve
@@ -190,6 +191,6 @@ def test_results_of_other_code_are_not_reused(tmp_path: Path, monkeypatch: pytes
     shards.run(_plan(2), tmp_path)
     doc = json.loads((tmp_path / "campaign.json").read_text())
     assert doc["code_sha256"] == shards.code_digest()
-    monkeypatch.setattr(shards, "code_digest", lambda: "another build")
+    monkeypatch.setattr(shards, "code_digest", lambda *a: "another build")
     shards.run(_plan(2), tmp_path)
     assert CALLS == ["s0", "s1", "s0", "s1"], "shards computed by other code are run again"

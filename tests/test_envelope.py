@@ -144,11 +144,11 @@ def test_interrupted_run_resumes(never_brake: specmod.CageSpec, tmp_path) -> Non
 
     with pytest.raises(Stop):
         run_envelope(never_brake, grid=refuting_grid(), config=CFG, cache_dir=tmp_path / "cache",
-                     progress=stop_after_two)
+                     progress=stop_after_two, shard_cells=1)
     calls: list[int] = []
     res = run_envelope(never_brake, grid=refuting_grid(), config=CFG, cache_dir=tmp_path / "cache",
-                       progress=lambda d, t: calls.append(d))
-    assert calls[0] == 2 and calls[-1] == 4  # two cells came from the partial file
+                       progress=lambda d, t: calls.append(d), shard_cells=1)
+    assert calls[0] == 2 and calls[-1] == 4  # two cells came from the finished shards
     assert len(res.cells) == 4 and res.counts()[ProofVerdict.REFUTED] == 4
 
 

@@ -16,8 +16,8 @@ from pathlib import Path
 
 import pytest
 
-from cageverify import io
-from cageverify.campaign import naturalistic, policies, shards
+from cageverify import io, shards
+from cageverify.campaign import naturalistic, policies
 from cageverify.spec import bundled_path
 from cageverify.spec import load as load_spec
 from tests.test_atomic_outputs import _plan

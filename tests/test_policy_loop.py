@@ -77,7 +77,9 @@ def _cli(*args: str) -> subprocess.CompletedProcess[str]:
 @pytest.mark.parametrize("args,needle", [
     (["--at", "v=20,th=3,closing=0,mu=1,decel=3", "--policy", "training/runs/ddpg_sc/seed0/policy"],
      "ddpg_sc/seed0/policy/policy.json: architecture: the deep actor reads an 8-step window through an LSTM"),
-    (["--policy", "training/runs/shallow_ddpg_sc/seed0/policy"], "one --at cell at a time"),
+    (["--no-cage"], "--no-cage: the cage can be taken off only with a policy in the loop"),
+    (["--policy", "training/runs/ddpg_sc/seed0/policy", "--speeds", "20"], "the deep actor reads an 8-step window"),
+    (["--speeds", "20,x"], "--speeds"),
     (["--at", "v=20,th=3,closing=0,mu=0.4:1,decel=3"], "--at mu: takes one value, not a range"),
     (["--at", "v=20,th=3,closing=0,mu=1,decel=3,a=1,a=2"], "--at a: given twice"),
 ])

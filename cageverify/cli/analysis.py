@@ -12,6 +12,8 @@ import typer
 from cageverify.cli.common import (
     DEFAULT_GUARD_S,
     DEFAULT_RLIMIT,
+    AddressOpt,
+    BackendOpt,
     EvidenceOpt,
     GuardOpt,
     JobsOpt,
@@ -59,10 +61,21 @@ def envelope(
                                                 "reproducible.", min=0.01, max=1e6,
                                                 callback=refuse_non_finite)] = None,
     policy: Annotated[Path | None, typer.Option("--policy", help="A shipped policy folder to put in the loop "
-                                                "instead of the adversarial policy (with --at; feed-forward "
-                                                "networks: the shallow actors).")] = None,
+                                                "instead of the adversarial policy, for one --at cell or the "
+                                                "grid (feed-forward networks: the shallow actors).")] = None,
     cage_on: Annotated[bool, typer.Option("--cage/--no-cage", help="With --policy: the cage on (default) or off.")
                        ] = True,
+    speeds: Annotated[str | None, typer.Option(help="The grid's host speeds [m/s], comma-separated "
+                                               "(default 10,15,20,25,30).")] = None,
+    headways: Annotated[str | None, typer.Option(help="The grid's time headways [s] (default 1,1.5,2,2.5,3).")
+                        ] = None,
+    closings: Annotated[str | None, typer.Option(help="The grid's closing speeds v_host - v_lead [m/s] "
+                                                 "(default -3,0,3).")] = None,
+    frictions: Annotated[str | None, typer.Option(help="The grid's frictions (default 0.4,0.6,0.8,1).")] = None,
+    decels: Annotated[str | None, typer.Option(help="The grid's lead decelerations [m/s^2] (default 3,6).")
+                      ] = None,
+    backend: BackendOpt = "local",
+    address: AddressOpt = None,
     jobs: JobsOpt = 2,
     cache: Annotated[bool, typer.Option("--cache/--no-cache", help="Reuse a cached grid result.")] = True,
     standstill: Annotated[bool, typer.Option("--standstill/--no-standstill", help="After the grid, ask per friction "
@@ -115,18 +128,27 @@ def envelope(
                 print(bmcmod.render_result(res))
             verdicts = [res.verdict]
         else:
-            if policy is not None or not cage_on:
-                raise InputError(None, "--policy", "a policy in the loop (or --no-cage) is asked one --at cell at a "
-                                                   "time so far; the grid runs the adversarial policy with the cage on")
+            if policy is None and not cage_on:
+                raise InputError(None, "--no-cage", "the cage can be taken off only with a policy in the loop "
+                                                    "(--policy): the adversarial policy without a cage collides "
+                                                    "at once")
+            dflt = envmod.EnvelopeGrid()
+            grid = envmod.EnvelopeGrid(
+                v_host_mps=dflt.v_host_mps if speeds is None else parse_list(speeds, "--speeds"),
+                time_headway_s=dflt.time_headway_s if headways is None else parse_list(headways, "--headways"),
+                closing_mps=dflt.closing_mps if closings is None else parse_list(closings, "--closings"),
+                friction=dflt.friction if frictions is None else parse_list(frictions, "--frictions"),
+                lead_decel_mps2=dflt.lead_decel_mps2 if decels is None else parse_list(decels, "--decels"))
             base = envmod.ENVELOPE_CONFIG
             cfg = replace(base, horizon_steps=steps, z3_rlimit=base.z3_rlimit if z3_rlimit is None else z3_rlimit,
                           paving_budget=base.paving_budget if paving_budget is None else paving_budget,
                           guard_s=guard, zonotope_runs=base.zonotope_runs if zonotope_runs is None else zonotope_runs)
             with progress_bar("envelope cells", quiet=json_out) as progress:
-                result = envmod.run_envelope(cages, config=cfg, out_dir=out_dir, jobs=jobs, use_cache=cache,
-                                             progress=progress)
+                result = envmod.run_envelope(cages, grid=grid, config=cfg, out_dir=out_dir, jobs=jobs,
+                                             use_cache=cache, progress=progress, backend=backend, address=address,
+                                             policy=policy, cage=cage_on)
             envmod.plot_envelope(result, out_dir / "envelope.png")
-            still = [] if not standstill else envmod.standstill(
+            still = [] if not standstill or policy is not None else envmod.standstill(
                 cages, result.grid.friction, out_dir=out_dir, config=replace(bmcmod.BmcConfig(), guard_s=guard))
             if json_out:
                 print(json.dumps(result.to_json() | {"standstill": still}, indent=2))
@@ -151,7 +173,8 @@ def envelope(
                                budgets={"per_cell": bmcmod.budget_json(cfg),
                                         "standstill": bmcmod.budget_json(replace(bmcmod.BmcConfig(), guard_s=guard))},
                                reproducible=all(c.reproducible for c in result.cells)
-                               and all(r.get("reproducible", True) for r in still))
+                               and all(r.get("reproducible", True) for r in still),
+                               policy=result.policy, cage=cage_on)
     except InputError as e:
         exit_bad_input(e)
     raise typer.Exit(exit_code(verdicts))
@@ -184,6 +207,14 @@ def parse_ranges(text: str, option: str, keys: tuple[str, ...], *, optional: tup
     if missing:
         raise InputError(None, option, f"missing {', '.join(missing)}")
     return out
+
+
+def parse_list(text: str, option: str) -> tuple[Fraction, ...]:
+    """``a,b,c``: exact decimals (the grid checks them further)."""
+    parts = [x for x in text.split(",") if x.strip()]
+    if not parts:
+        raise InputError(None, option, "expected comma-separated numbers")
+    return tuple(parse_fraction(x, None, option) for x in parts)
 
 
 def parse_keyvals(text: str, option: str, keys: tuple[str, ...]) -> dict[str, Fraction]:

@@ -203,3 +203,7 @@ DEFAULT_RLIMIT, DEFAULT_GUARD_S = 32_000_000, 600.0
 
 JobsOpt = Annotated[int, typer.Option("--jobs", "-j", help="Parallel shards (local processes, or Ray CPUs "
                                       "of a new local instance).", min=1)]
+
+
+BackendOpt = Annotated[str, typer.Option(help="Where shards run: local (processes) or ray.")]
+AddressOpt = Annotated[str | None, typer.Option(help="Ray cluster address (default: start a local instance).")]

@@ -8,6 +8,8 @@ from typing import TYPE_CHECKING, Annotated, Any, TypeVar
 import typer
 
 from cageverify.cli.common import (
+    AddressOpt,
+    BackendOpt,
     EvidenceOpt,
     JobsOpt,
     SpecOpt,
@@ -32,8 +34,6 @@ ShippedOpt = Annotated[bool, typer.Option("--shipped", help="Add the IDM, every 
 PolicyArgs = Annotated[list[str] | None, typer.Argument(
     help="Policies: 'idm', a policy folder (training/runs/ddpg_sc/seed0/policy), or an ONNX card (.toml); "
          "optionally labelled: ddpg_sc=training/runs/ddpg_sc/seed0/policy.", show_default=False)]
-BackendOpt = Annotated[str, typer.Option(help="Where shards run: local (processes) or ray.")]
-AddressOpt = Annotated[str | None, typer.Option(help="Ray cluster address (default: start a local instance).")]
 FreshOpt = Annotated[bool, typer.Option("--fresh", help="Discard finished shards in OUT and start over.")]
 
 T = TypeVar("T")

@@ -146,8 +146,10 @@ def rss(evidence_dir: str | Path, sweep: RssSweep, *, spec: CageSpec | str | Pat
 def envelope(evidence_dir: str | Path, result_json_path: str | Path, summary: Mapping[str, Any], *,
              spec: CageSpec | str | Path | None, command: Sequence[str],
              images: Sequence[str | Path] | Mapping[str, str] = (), budgets: Mapping[str, object] | None = None,
-             reproducible: bool = True) -> Evidence:
-    """``EV-envelope`` from plain data: ``summary`` holds the cell counts ``proved``,
+             reproducible: bool = True, policy: Mapping[str, str] | None = None, cage: bool = True) -> Evidence:
+    """``EV-envelope`` from plain data (with a learned ``policy`` in the loop, its identity
+    ``{"path", "class", "sha256"}``: ``EV-envelope-<model>-<seed>-caged`` or ``-uncaged``,
+    citing the policy's weights too): ``summary`` holds the cell counts ``proved``,
     ``refuted``, ``unknown``, ``error`` (or ``errors``), optionally ``checks`` (a list of
     ``{"name", "verdict", "detail"}``, verdict a prover or a record verdict) and any
     other scalar figures; ``images`` PNG files (or a mapping file -> caption).
@@ -196,10 +198,24 @@ def envelope(evidence_dir: str | Path, result_json_path: str | Path, summary: Ma
     folder = Path(result_json_path).parent
     artefacts += [folder / name for name in ("standstill.json", "counterexamples", "standstill")
                   if (folder / name).exists()]
-    return write_record(evidence_dir, id="EV-envelope", kind=Kind.ENVELOPE, command=command,
+    about: dict[str, Path] = {"spec": spec_file(s)}
+    rid, title = "EV-envelope", f"Bounded model checking of the caged closed loop ({s.name})"
+    if policy is not None:
+        folder_p = Path(policy["path"])
+        weights = folder_p / "policy.json" if folder_p.is_dir() else folder_p
+        label = "-".join(part for part in (folder_p.parent.parent.name, folder_p.parent.name) if part) \
+            if folder_p.name == "policy" else folder_p.stem
+        safe = "".join(ch if ch.isalnum() or ch == "-" else "-" for ch in label)
+        rid = f"EV-envelope-{safe}-{'caged' if cage else 'uncaged'}"
+        title = (f"Bounded model checking of the closed loop with {label} driving, the {s.name} cage "
+                 + ("on" if cage else "off"))
+        about["policy"] = weights
+    elif not cage:
+        raise RecordError(result_json_path, "cage", "an envelope without the cage needs a policy in the loop")
+    return write_record(evidence_dir, id=rid, kind=Kind.ENVELOPE, command=command,
                         verdict=_verdict_of_counts(n["proved"], n["refuted"], n["unknown"], n["error"]),
-                        title=f"Bounded model checking of the caged closed loop ({s.name})",
-                        about={"spec": spec_file(s), **code_roles(envelope_code, bmc, paving, reach, query,
+                        title=title,
+                        about={**about, **code_roles(envelope_code, bmc, paving, reach, query,
                                                                    step_graph, interval, enclosure, certify, z3work,
                                                                    dynamics, rules, ops, graph, kernel)},
                         figures=figures, checks=checks, artefacts=artefacts, captions=captions, budgets=budgets,

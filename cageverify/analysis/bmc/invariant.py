@@ -113,10 +113,13 @@ def stopping_candidate(friction: object, lead: LeadBounds | None = None, params:
     With rho = 1 - dt/tau the lag gives a_k - c = rho^k (a_0 - c) for a constant
     command c <= -mu g, so the host's speed stays below the ramp V + c k dt with
 
-        V = v + t_l max(a + mu g, 0),  t_l = tau - dt   (= dt rho / (1 - rho))
+        V = v + t_l max(a + mu g, 0),  t_l = tau - dt   (= dt rho / (1 - rho)),
 
-    (V = 0 for a host at rest), and one step of full braking lowers V by at least
-    mu g dt. Its stopping distance is at most D_host = V^2 / (2 mu g) + V dt / 2,
+    and one step of full braking lowers V by at least mu g dt. A host at rest stays at
+    rest under full braking unless the lag still holds a > mu g dt / t_l (then
+    rho a + (1 - rho) c > 0 and it moves off): V = 0 at rest with a at most that, the
+    formula above otherwise (an earlier version took V = 0 at every state at rest, which
+    z3 refuted at rest with a = 3.49 for a cage that always brakes). Its stopping distance is at most D_host = V^2 / (2 mu g) + V dt / 2,
     which falls by at least the distance driven in the step. The lead, braking at
     most d = min(-a_min, mu g), drives at least D_lead = v_lead^2 / (2 d) - v_lead dt / 2
     before it stops. The candidate is gap + D_lead >= D_host + margin.
@@ -135,8 +138,8 @@ def stopping_candidate(friction: object, lead: LeadBounds | None = None, params:
     def holds(ops: Any, gap: Any, v: Any, a: Any, v_lead: Any) -> Any:
         c = ops.const
         zero = c(Fraction(0))
-        big_v = ops.where(ops.lt(zero, v),
-                          ops.add(v, ops.mul(c(t_l), ops.maximum(ops.add(a, c(mu_g)), zero))), zero)
+        moves = ops.or_(ops.lt(zero, v), ops.lt(c(mu_g * dt / t_l), a))
+        big_v = ops.where(moves, ops.add(v, ops.mul(c(t_l), ops.maximum(ops.add(a, c(mu_g)), zero))), zero)
         d_host = ops.add(ops.mul(c(1 / (2 * mu_g)), ops.mul(big_v, big_v)), ops.mul(c(dt / 2), big_v))
         d_lead = ops.sub(ops.mul(c(1 / (2 * d)), ops.mul(v_lead, v_lead)), ops.mul(c(dt / 2), v_lead))
         return ops.le(ops.add(d_host, c(g0)), ops.add(gap, d_lead))
@@ -144,7 +147,7 @@ def stopping_candidate(friction: object, lead: LeadBounds | None = None, params:
     return InvariantCandidate(
         f"stopping(mu={mu}, d={d}, margin={g0})",
         f"gap + v_lead^2/(2*{d}) - v_lead*{dt / 2} >= V^2/(2*{mu_g}) + V*{dt / 2} + {g0} m, "
-        f"V = v + {t_l}*max(a + {mu_g}, 0) (0 at rest)", holds)
+        f"V = v + {t_l}*max(a + {mu_g}, 0) (0 at rest with a <= {mu_g * dt / t_l})", holds)
 
 
 #: [z3 resource units] default work budget of one induction check (all its checks together)
