@@ -328,3 +328,39 @@ def test_stopping_candidate_counts_a_host_at_rest_that_the_lag_moves_off(always_
         nxt = exact_step(always_brake, (gap, Fraction(0), a, vl), Fraction(0), Fraction(0))
         assert (nxt[1] > 0) is moves  # the threshold is where the host really moves off
         assert bool(cand.holds(ex, gap, Fraction(0), a, vl)) is (not moves)  # V > 0 needs more than the margin
+
+
+def test_the_always_braking_cage_is_safe_forever(always_brake: specmod.CageSpec) -> None:
+    """The known answer of the unbounded tool: a cage that brakes fully is proved safe
+    forever from every state of the stopping-distance candidate (gap + v_l^2/12 - v_l/50
+    >= V^2/12 + V/50 + 1/2 at mu 0.8, the lead braking at up to 6 m/s^2), by parts; by
+    hand (stopping_candidate's docstring): V falls by mu g dt >= d dt a step, so H falls by
+    V dt, at least what the host drives; L falls by at most what the lead drives. The
+    proof is then sampled: exact steps from states inside stay inside."""
+    lead = LeadBounds(Fraction(-6), Fraction(2))
+    cand = bmc.stopping_candidate(MU, lead, margin_m=Fraction(1, 2))
+    r = bmc.check_invariant(always_brake, cand, MU, lead=lead)
+    assert r.verdict is ProofVerdict.PROVED and r.method == "by parts", r.reason
+    assert [x["part"] for x in r.parts if x["answer"] == "proved"] == ["lead", "host", "gap", "domain"]
+    assert "no collision, ever" in r.statement and "gap > 0, v >= 0, v_lead >= 0, a <= 4" in r.statement
+    ex, dom, rng = ExactOps(), InvariantDomain(), random.Random(5)
+    inside = 0
+    for _ in range(400):
+        st = (Fraction(rng.randint(1, 4000), 40), Fraction(rng.randint(0, 1200), 40),
+              Fraction(rng.randint(-400, 160), 40), Fraction(rng.randint(0, 1200), 40))
+        if not (cand.holds(ex, *st) and dom.holds(ex, *st)):
+            continue
+        inside += 1
+        for _ in range(5):
+            st = exact_step(always_brake, st, Fraction(rng.randint(-4, 4), 4), Fraction(rng.randint(-24, 8), 4))
+            assert cand.holds(ex, *st) and dom.holds(ex, *st) and st[0] > 0
+    assert inside > 50
+
+
+def test_a_failing_part_leaves_the_decision_to_the_whole_step(full_brake: specmod.CageSpec) -> None:
+    """The TH cage brakes nothing where TH > 10 s, so the host's part is violated (parts
+    are only sufficient); the whole step then refutes the candidate at rest, as before."""
+    r = bmc.check_invariant(full_brake, bmc.stopping_candidate(MU, margin_m=Fraction(1, 2)), MU)
+    assert r.verdict is ProofVerdict.REFUTED and r.method == "one step"
+    assert any(x["part"] == "host" and x["answer"] == "violated" for x in r.parts)
+    assert r.counterexample is not None and Fraction(r.counterexample["v"]) == 0

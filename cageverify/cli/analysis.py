@@ -1,5 +1,6 @@
-"""`cageverify envelope`, `rss`, `repair` and `lipschitz`: the closed loop and the policies
-analysed (bounded model checking, RSS, the repaired cage, Lipschitz bounds)."""
+"""`cageverify envelope`, `invariant`, `rss`, `repair` and `lipschitz`: the closed loop and the
+policies analysed (bounded model checking, unbounded induction, RSS, the repaired cage,
+Lipschitz bounds)."""
 
 import json
 import sys
@@ -230,6 +231,47 @@ def parse_keyvals(text: str, option: str, keys: tuple[str, ...]) -> dict[str, Fr
     if missing:
         raise InputError(None, option, f"missing {', '.join(missing)}")
     return out
+
+
+def invariant(
+    spec: SpecArg = None,
+    frictions: Annotated[str, typer.Option(help="Frictions, comma-separated.")] = "0.4,0.6,0.8,1",
+    decels: Annotated[str, typer.Option(help="The lead's largest decelerations [m/s^2], comma-separated.")] = "3,6",
+    margin: Annotated[str, typer.Option(help="The candidate's margin [m] at standstill.")] = "0.5",
+    out: Annotated[Path | None, typer.Option("--out", "-o", help="Write the rows as JSON to this file.")] = None,
+    rlimit: Annotated[int, typer.Option("--z3-rlimit", help="z3 work budget per check, in resource units.",
+                                        min=1)] = 20_000_000,
+    json_out: Annotated[bool, typer.Option("--json", help="Print the rows as JSON.")] = False,
+) -> None:
+    """Safety forever: is the stopping-distance candidate an inductive invariant of the caged loop,
+    for any action and lead acceleration (z3, exact)? Proved: no collision ever from inside it."""
+    from cageverify import spec as specmod
+    from cageverify.analysis import bmc as bmcmod
+    from cageverify.io import atomic_write_text
+
+    if out is not None:
+        ensure_output_dir(out.parent if str(out.parent) else Path("."), "--out")
+    try:
+        cages = specmod.resolve(spec)
+        mus, ds = parse_list(frictions, "--frictions"), parse_list(decels, "--decels")
+        g0 = parse_fraction(margin, None, "--margin")
+        rows, verdicts = [], []
+        for mu in mus:
+            for d in ds:
+                lead = bmcmod.LeadBounds(a_min_mps2=-d)
+                r = bmcmod.check_invariant(cages, bmcmod.stopping_candidate(mu, lead, margin_m=g0), mu, lead=lead,
+                                           rlimit=rlimit)
+                rows.append({"spec": cages.name, "spec_sha256": cages.sha256, "lead_decel_mps2": str(d), **r.to_json()})
+                verdicts.append(r.verdict)
+                if not json_out:
+                    print(f"mu {float(mu):g}, lead decel {float(d):g}: " + bmcmod.render_invariant(r), end="")
+        if out is not None:
+            atomic_write_text(out, json.dumps(rows, indent=1) + "\n")
+        if json_out:
+            print(json.dumps(rows, indent=2))
+    except InputError as e:
+        exit_bad_input(e)
+    raise typer.Exit(exit_code(verdicts))
 
 
 def rss(

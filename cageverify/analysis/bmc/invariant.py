@@ -4,6 +4,15 @@ A candidate (:class:`InvariantCandidate`, written once over the ops interface) a
 domain are checked exactly in nonlinear real arithmetic (z3's nlsat) by
 :func:`check_invariant`: PROVED means no collision ever from any state inside; a
 violation is replayed one step in exact rationals.
+
+A *separable* candidate, ``gap + L(v_lead) >= H(v, a) + margin`` (the stopping-distance
+one), is first checked by parts, each a far smaller nonlinear problem than the whole
+step: the lead's part falls by at most the distance the lead drives, the host's part
+falls by at least the distance the host drives, the step's gap update is that
+difference of distances, and the domain is preserved. Together they give
+``g(s') >= g(s)`` for ``g = gap + L - H - margin``, hence induction; where a part fails
+(it is only sufficient) the whole step is checked as before, so a refutation is
+always of the candidate itself.
 """
 
 from __future__ import annotations
@@ -52,6 +61,20 @@ class _Z3Presentation(Z3Ops):
 InvariantFn = Callable[[Any, Any, Any, Any, Any], Any]
 
 
+#: part(ops, x, y) -> a value of that backend: L(v_lead) (y unused) or H(v, a)
+PartFn = Callable[[Any, Any, Any], Any]
+
+
+@dataclass(frozen=True)
+class Separable:
+    """``gap + lead(v_lead) >= host(v, a) + margin``, the form :func:`check_invariant`
+    can check by parts."""
+
+    lead: PartFn
+    host: PartFn
+    margin: Fraction
+
+
 @dataclass(frozen=True)
 class InvariantCandidate:
     """A candidate invariant written once over the ops interface (z3 and exact rationals)."""
@@ -59,6 +82,15 @@ class InvariantCandidate:
     name: str
     description: str
     holds: InvariantFn
+    parts: Separable | None = None  # set by separable(): the same condition, by parts
+
+
+def separable(name: str, description: str, lead: PartFn, host: PartFn, margin: Fraction) -> InvariantCandidate:
+    """The candidate ``gap + lead(v_lead) >= host(v, a) + margin`` (``holds`` built from the parts)."""
+    def holds(ops: Any, gap: Any, v: Any, a: Any, v_lead: Any) -> Any:
+        return ops.le(ops.add(host(ops, v, a), ops.const(margin)), ops.add(gap, lead(ops, v_lead, None)))
+
+    return InvariantCandidate(name, description, holds, Separable(lead, host, margin))
 
 
 @dataclass(frozen=True)
@@ -84,6 +116,18 @@ class InvariantDomain:
                 raise BmcInputError(None, f"domain.{n}", f"empty interval: {lo} > {hi}")
             object.__setattr__(self, n, (lo, hi))
 
+    def describe(self) -> str:
+        """The domain in words: ``gap > 0, v >= 0, v_lead >= 0, a <= 4``."""
+        out = ["gap > 0"]
+        for name, (lo, hi) in (("v", self.v_host_mps), ("v_lead", self.v_lead_mps), ("a", self.a_host_mps2)):
+            if lo is not None and hi is not None:
+                out.append(f"{lo} <= {name} <= {hi}")
+            elif lo is not None:
+                out.append(f"{name} >= {lo}")
+            elif hi is not None:
+                out.append(f"{name} <= {hi}")
+        return ", ".join(out)
+
     def holds(self, ops: Any, gap: Any, v: Any, a: Any, v_lead: Any) -> Any:
         c = ops.const
         out = ops.lt(c(Fraction(0)), gap)
@@ -108,7 +152,7 @@ def headway_candidate(headway_s: object, margin_m: object = 0) -> InvariantCandi
 
 def stopping_candidate(friction: object, lead: LeadBounds | None = None, params: VehicleParams | None = None,
                        margin_m: object = 1) -> InvariantCandidate:
-    """An RSS-style candidate, exact for the discrete dynamics under full braking.
+    """An RSS-style candidate for a host that brakes fully, in the separable form.
 
     With rho = 1 - dt/tau the lag gives a_k - c = rho^k (a_0 - c) for a constant
     command c <= -mu g, so the host's speed stays below the ramp V + c k dt with
@@ -119,10 +163,17 @@ def stopping_candidate(friction: object, lead: LeadBounds | None = None, params:
     rest under full braking unless the lag still holds a > mu g dt / t_l (then
     rho a + (1 - rho) c > 0 and it moves off): V = 0 at rest with a at most that, the
     formula above otherwise (an earlier version took V = 0 at every state at rest, which
-    z3 refuted at rest with a = 3.49 for a cage that always brakes). Its stopping distance is at most D_host = V^2 / (2 mu g) + V dt / 2,
-    which falls by at least the distance driven in the step. The lead, braking at
-    most d = min(-a_min, mu g), drives at least D_lead = v_lead^2 / (2 d) - v_lead dt / 2
-    before it stops. The candidate is gap + D_lead >= D_host + margin.
+    z3 refuted at rest with a = 3.49 for a cage that always brakes).
+
+    Both cars are taken to brake at d = min(-a_min, mu g), the lead's hardest braking:
+    the host brakes at least that hard (mu g >= d), so its stopping distance is at most
+    H = V^2 / (2 d) + V dt / 2, which falls by at least V dt >= the distance it drives
+    in a step; the lead drives at least L = v_lead^2 / (2 d) - v_lead dt / 2 before it
+    stops, and L falls by at most what the lead drives. Taking the host's braking as
+    weak as the lead's is what makes the gap stay positive *during* the stop, not only
+    at its end (a host that brakes harder than the lead closes the gap first, and an
+    earlier version with H = V^2 / (2 mu g) let z3 reach gap <= 0 one step later).
+    The candidate is gap + L >= H + margin.
     """
     lb = lead or LeadBounds()
     p = params or VehicleParams()
@@ -134,20 +185,23 @@ def stopping_candidate(friction: object, lead: LeadBounds | None = None, params:
     t_l = p.actuator_lag_s - p.dt_s
     dt = p.dt_s
     g0 = parse_fraction(margin_m, "margin_m")
+    rest_a = mu_g * dt / t_l
 
-    def holds(ops: Any, gap: Any, v: Any, a: Any, v_lead: Any) -> Any:
+    def host(ops: Any, v: Any, a: Any) -> Any:
         c = ops.const
         zero = c(Fraction(0))
-        moves = ops.or_(ops.lt(zero, v), ops.lt(c(mu_g * dt / t_l), a))
+        moves = ops.or_(ops.lt(zero, v), ops.lt(c(rest_a), a))
         big_v = ops.where(moves, ops.add(v, ops.mul(c(t_l), ops.maximum(ops.add(a, c(mu_g)), zero))), zero)
-        d_host = ops.add(ops.mul(c(1 / (2 * mu_g)), ops.mul(big_v, big_v)), ops.mul(c(dt / 2), big_v))
-        d_lead = ops.sub(ops.mul(c(1 / (2 * d)), ops.mul(v_lead, v_lead)), ops.mul(c(dt / 2), v_lead))
-        return ops.le(ops.add(d_host, c(g0)), ops.add(gap, d_lead))
+        return ops.add(ops.mul(c(1 / (2 * d)), ops.mul(big_v, big_v)), ops.mul(c(dt / 2), big_v))
 
-    return InvariantCandidate(
+    def lead_part(ops: Any, v_lead: Any, _: Any) -> Any:
+        c = ops.const
+        return ops.sub(ops.mul(c(1 / (2 * d)), ops.mul(v_lead, v_lead)), ops.mul(c(dt / 2), v_lead))
+
+    return separable(
         f"stopping(mu={mu}, d={d}, margin={g0})",
-        f"gap + v_lead^2/(2*{d}) - v_lead*{dt / 2} >= V^2/(2*{mu_g}) + V*{dt / 2} + {g0} m, "
-        f"V = v + {t_l}*max(a + {mu_g}, 0) (0 at rest with a <= {mu_g * dt / t_l})", holds)
+        f"gap + v_lead^2/(2*{d}) - v_lead*{dt / 2} >= V^2/(2*{d}) + V*{dt / 2} + {g0} m, "
+        f"V = v + {t_l}*max(a + {mu_g}, 0) (0 at rest with a <= {rest_a})", lead_part, host, g0)
 
 
 #: [z3 resource units] default work budget of one induction check (all its checks together)
@@ -166,11 +220,15 @@ class InvariantResult:
     reproducible: bool = True  # False when the wall-clock guard cut it short
     rlimit: int = INVARIANT_RLIMIT  # the z3 work budget it ran under
     rlimit_used: int = 0
+    method: str = "one step"  # "by parts" when the separable checks proved it
+    domain: str = ""  # InvariantDomain.describe()
+    parts: tuple[Mapping[str, Any], ...] = ()  # the separable checks: name, answer, work
 
     @property
     def statement(self) -> str:
         if self.verdict is ProofVerdict.PROVED:
-            return (f"proved: every state with ({self.description}) and in the domain stays so after one "
+            return (f"proved: every state with ({self.description}) and in the domain ({self.domain}) stays so "
+                    f"after one "
                     f"step for every action in [-1, 1] and lead acceleration in the bounds, at mu = {self.friction}, "
                     f"and every such state has gap > 0: no collision, ever, from inside it")
         if self.verdict is ProofVerdict.REFUTED:
@@ -180,15 +238,24 @@ class InvariantResult:
 
     def to_json(self) -> dict[str, Any]:
         return {"verdict": self.verdict.value, "candidate": self.candidate, "description": self.description,
-                "friction": str(self.friction), "reason": self.reason, "seconds": round(self.seconds, 4),
+                "friction": str(self.friction), "domain": self.domain, "reason": self.reason, "seconds": round(self.seconds, 4),
                 "counterexample": None if self.counterexample is None else dict(self.counterexample),
                 "reproducible": self.reproducible, "budget": {"z3_rlimit": self.rlimit},
-                "work": {"z3_rlimit": self.rlimit_used}, "statement": self.statement}
+                "work": {"z3_rlimit": self.rlimit_used}, "method": self.method, "parts": [dict(x) for x in self.parts],
+                "statement": self.statement}
 
 
 def _nra_tactic(ctx: z3.Context) -> z3.Tactic:
     """nlsat after removing the if-then-else terms (max, min, where) the rules produce."""
     return z3.Then("simplify", "propagate-values", "elim-term-ite", "simplify", "qfnra-nlsat", ctx=ctx)
+
+
+def _parts_tactic(ctx: z3.Context) -> z3.Tactic:
+    """nlsat for the separable checks, with less preprocessing: z3 5.5's nlsat ran for
+    over 14 minutes, past its resource limit, on the host's part at mu 0.4 and 0.6 with
+    the lead braking at 3 m/s^2 after propagate-values and a second simplify; this
+    pipeline decides each of those in seconds (the grid of known answers in the tests)."""
+    return z3.Then("simplify", "elim-term-ite", "qfnra-nlsat", ctx=ctx)
 
 
 
@@ -214,10 +281,15 @@ def check_invariant(spec: CageSpec, candidate: InvariantCandidate, friction: obj
         args = (st["gap"], st["v"], st["a"], st["v_lead"])
         return o.and_(candidate.holds(o, *args), dom.holds(o, *args))
 
-    def done(verdict: ProofVerdict, reason: str | None, cex: Mapping[str, str] | None = None) -> InvariantResult:
+    parts: list[dict[str, Any]] = []
+
+    def done(verdict: ProofVerdict, reason: str | None, cex: Mapping[str, str] | None = None,
+             method: str = "one step") -> InvariantResult:
         return InvariantResult(verdict, candidate.name, candidate.description, mu, reason,
-                               time.perf_counter() - start, cex, reproducible=not solver.guard_hit,
-                               rlimit=rlimit, rlimit_used=solver.used)
+                               time.perf_counter() - start, cex,
+                               reproducible=not solver.guard_hit and all(x["reproducible"] for x in parts),
+                               rlimit=rlimit, rlimit_used=solver.used + sum(x["work"] for x in parts),
+                               method=method, domain=dom.describe(), parts=tuple(parts))
 
     c = ops.const
     out = closed_loop(ops, spec, p, RewardParams(), s0["gap"], s0["v"], s0["a"], s0["v_lead"], u0["action"],
@@ -234,6 +306,10 @@ def check_invariant(spec: CageSpec, candidate: InvariantCandidate, friction: obj
         return done(ProofVerdict.UNKNOWN, "vacuous: no state satisfies the candidate within the domain")
     if r == z3.unknown:
         return done(ProofVerdict.UNKNOWN, f"on the premises: {solver.reason}")
+    if candidate.parts is not None:
+        deadline = None if guard_s is None else start + guard_s
+        if _by_parts(candidate.parts, dom, ops, s0, s1, inputs, here, p.dt_s, rlimit, deadline, parts):
+            return done(ProofVerdict.PROVED, None, method="by parts")
     for what, goal, with_step in (("a sufficient condition for gap > 0", s0["gap"] > 0, False),
                                   ("preserved by one step", inv(ops, s1), True)):
         solver.push()
@@ -254,6 +330,55 @@ def check_invariant(spec: CageSpec, candidate: InvariantCandidate, friction: obj
             return done(ProofVerdict.ERROR, f"internal error: z3's violation does not replay exactly ({problem})", cex)
         solver.pop()
     return done(ProofVerdict.PROVED, None)
+
+
+def _by_parts(parts: Separable, dom: InvariantDomain, ops: Any, s0: Mapping[str, Any], s1: Mapping[str, Any],
+              inputs: list[Any], here: Any, dt: Fraction, rlimit: int, deadline: float | None,
+              log: list[dict[str, Any]]) -> bool:
+    """The separable checks (module docstring), each in its own solver, ``rlimit`` for all of
+    them together; True when every one is proved. With g = gap + L - H - margin:
+
+    * lead: L(v_lead') - L(v_lead) + dt (v_lead + v_lead') / 2 >= 0, over the domain;
+    * host: H(v', a') - H(v, a) + dt (v + v') / 2 <= 0, over the domain, then (if that
+      fails) over the candidate;
+    * gap: gap' - gap = dt ((v_lead + v_lead') - (v + v')) / 2, the step's own gap update;
+    * domain: the candidate and the domain give the domain one step later.
+
+    Then g' - g = (lead) - (host) >= 0, so g >= 0 is preserved, and the domain with it."""
+    def args(st: Mapping[str, Any]) -> tuple[Any, ...]:
+        return st["gap"], st["v"], st["a"], st["v_lead"]
+
+    c = ops.const
+    half = c(dt / 2)
+    lead_drop = ops.add(ops.sub(parts.lead(ops, s1["v_lead"], None), parts.lead(ops, s0["v_lead"], None)),
+                        ops.mul(half, ops.add(s0["v_lead"], s1["v_lead"])))
+    host_drop = ops.add(ops.sub(parts.host(ops, s1["v"], s1["a"]), parts.host(ops, s0["v"], s0["a"])),
+                        ops.mul(half, ops.add(s0["v"], s1["v"])))
+    gap_step = ops.mul(half, ops.sub(ops.add(s0["v_lead"], s1["v_lead"]), ops.add(s0["v"], s1["v"])))
+    in_dom = dom.holds(ops, *args(s0))
+    checks = [("lead", in_dom, ops.le(c(Fraction(0)), lead_drop)),
+              ("host", in_dom, ops.le(host_drop, c(Fraction(0)))),
+              ("host", here, ops.le(host_drop, c(Fraction(0)))),
+              ("gap", z3.BoolVal(True), s1["gap"] - s0["gap"] == gap_step),
+              ("domain", here, dom.holds(ops, *args(s1)))]
+    used = 0
+    proved: set[str] = set()
+    for name, premise, goal in checks:
+        if name in proved:
+            continue
+        solver = BudgetedSolver(max(1, rlimit - used), guard_deadline=deadline, tactic=_parts_tactic)
+        solver.add(premise, *inputs, z3.Not(goal))
+        r = solver.check()
+        used += solver.used
+        log.append({"part": name, "premise": "domain" if premise is in_dom else "candidate" if premise is here
+                    else "step alone", "answer": "proved" if r == z3.unsat else "violated" if r == z3.sat else "unknown",
+                    "work": solver.used, "reproducible": not solver.guard_hit,
+                    **({"reason": solver.reason} if r == z3.unknown else {})})
+        if r == z3.unsat:
+            proved.add(name)
+        elif name != "host" or premise is here:
+            return False  # this part fails (it is only sufficient): the whole step decides
+    return proved == {"lead", "host", "gap", "domain"}
 
 
 def _replay_step(spec: CageSpec, candidate: InvariantCandidate, dom: InvariantDomain, mu: Fraction,
@@ -283,6 +408,7 @@ def _replay_step(spec: CageSpec, candidate: InvariantCandidate, dom: InvariantDo
 
 def render_invariant(result: InvariantResult) -> str:
     """One invariant check as plain text."""
-    lines = [f"{result.candidate}: {result.verdict.value} ({result.seconds:.2f} s)",
-             f"candidate: {result.description}", result.statement]
+    lines = [f"{result.candidate}: {result.verdict.value} ({result.seconds:.2f} s, {result.method}, "
+             f"{result.rlimit_used} z3 resource units)", f"candidate: {result.description}", result.statement]
+    lines += [f"  part {x['part']} over the {x['premise']}: {x['answer']} ({x['work']} units)" for x in result.parts]
     return "\n".join(lines) + "\n"
