@@ -48,6 +48,7 @@ bench: $(STAMP)
 	$(BIN)/python bench/bench_audit.py
 	$(BIN)/python bench/bench_bmc.py
 	$(BIN)/python bench/bench_reach.py
+	$(BIN)/python bench/bench_invariant.py
 	$(BIN)/python bench/bench_netbounds.py
 	$(BIN)/python bench/bench_falsify.py
 	$(BIN)/python bench/bench_determinism.py

@@ -96,3 +96,13 @@ def test_a_range_cell_from_the_cli_is_proved_as_a_whole(tmp_path: Path) -> None:
     assert r.returncode == 0, r.stderr
     doc = json.loads(r.stdout)
     assert doc["verdict"] == "proved" and doc["box"]["v_host_mps"] == ["49/2", "51/2"]
+
+
+def test_a_range_of_lead_braking_limits_is_its_hardest(tmp_path: Path) -> None:
+    """decel=3:6: the lead may brake down to any limit in [3, 6], i.e. accelerations in
+    [-6, 2] (the union over the range), so the cell is asked at the hardest limit."""
+    r = _cli("envelope", "tests/specs/toy/always_brake.toml", "--at", "v=24.5:25.5,th=2,closing=0,mu=0.8,decel=3:6",
+             "--horizon", "4", "--json", "-o", str(tmp_path / "out"))
+    assert r.returncode == 0, r.stderr
+    doc = json.loads(r.stdout)
+    assert doc["verdict"] == "proved" and doc["lead"] == {"a_min_mps2": "-6", "a_max_mps2": "2"}

@@ -42,7 +42,8 @@ def envelope(
                                            "friction, lead's maximum deceleration [m/s^2]); gap=3 [m] instead "
                                            "of th= for a host at rest (v=0); optionally a=-1 (the host's "
                                            "initial acceleration [m/s^2], default 0). v, th, gap, closing and "
-                                           "a take ranges lo:hi (a cell: proved for every state in it, or the "
+                                           "a take ranges lo:hi, and so does decel (the lead braking down to any "
+                                           "limit in it: the hardest covers them all) (a cell: proved for every state in it, or the "
                                            "largest proved sub-cells reported).")] = None,
     horizon: Annotated[float, typer.Option(help="Horizon [s] (at 25 Hz).", min=0.04, max=3600.0,
                                            callback=refuse_non_finite)] = 10.0,
@@ -100,7 +101,7 @@ def envelope(
         if at is not None:
             keys = ("v", "gap", "closing", "mu", "decel") if "gap=" in at.replace(" ", "") else \
                 ("v", "th", "closing", "mu", "decel")
-            vals = parse_ranges(at, "--at", keys, optional=("a",), ranged=("v", "th", "gap", "closing", "a"))
+            vals = parse_ranges(at, "--at", keys, optional=("a",), ranged=("v", "th", "gap", "closing", "a", "decel"))
             d = bmcmod.BmcConfig()
             cfg = replace(d, horizon_steps=steps, z3_rlimit=d.z3_rlimit if z3_rlimit is None else z3_rlimit,
                           paving_budget=d.paving_budget if paving_budget is None else paving_budget, guard_s=guard,
@@ -108,7 +109,10 @@ def envelope(
             box = bmcmod.InitialBox(v_host_mps=vals["v"], closing_mps=vals["closing"],
                                     a_host_mps2=vals.get("a", (Fraction(0), Fraction(0))),
                                     gap_m=vals.get("gap"), time_headway_s=vals.get("th"))
-            mu, decel = vals["mu"][0], vals["decel"][0]
+            # a range of braking limits: the lead may brake down to any limit in it, so its
+            # accelerations are those of the hardest limit (a proof covers every limit, a
+            # counterexample is for some limit in the range, as for every ranged key)
+            mu, decel = vals["mu"][0], vals["decel"][1]
             if policy is not None:
                 from cageverify.analysis.bmc.policy import bmc_policy
                 from cageverify.analysis.reach.network import from_policy
@@ -197,7 +201,7 @@ def parse_ranges(text: str, option: str, keys: tuple[str, ...], *, optional: tup
         lo_s, colon, hi_s = v.partition(":")
         if colon and k not in ranged:
             why = ("the step is traced at one friction" if k == "mu" else
-                   "the lead's braking limit is one bound of the adversary" if k == "decel" else "a single value")
+                   "a single value")
             raise InputError(None, f"{option} {k}", f"takes one value, not a range ({why})")
         lo = parse_fraction(lo_s, None, f"{option} {k}")
         hi = parse_fraction(hi_s, None, f"{option} {k}") if colon else lo
