@@ -18,7 +18,7 @@ import pytest
 from cageverify import shards
 from cageverify import spec as specmod
 from cageverify.analysis.bmc import BmcConfig, BmcInputError
-from cageverify.analysis.envelope import EnvelopeGrid, run_envelope
+from cageverify.analysis.envelope import EnvelopeGrid, render_summary, run_envelope
 from cageverify.analysis.envelope.run import spec_from_json, spec_json
 from cageverify.prover.engine import ProofVerdict
 from cageverify.sim.rollout import rollout
@@ -170,6 +170,8 @@ def test_a_policy_in_the_loop_over_a_grid(tmp_path: Path) -> None:
                     cage_enabled=False)[0]
     assert again.collided
     assert (tmp_path / "bare" / "counterexamples" / "cell0000" / "scenario.toml").is_file()
+    assert f"{folder} driving, the {spec.name} cage on" in render_summary(caged)
+    assert "cage OFF" in render_summary(bare) and "any policy" in render_summary(adversary)
 
 
 def test_a_policy_that_changed_on_disk_is_refused(tmp_path: Path) -> None:

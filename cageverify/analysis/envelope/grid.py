@@ -219,9 +219,11 @@ def config_json(cfg: BmcConfig) -> dict[str, Any]:
     return d
 
 
-#: package parts the envelope's verdicts cannot depend on
+#: package parts the envelope's verdicts cannot depend on (its own rendering included: a
+#: figure's title changed is no reason to recompute 600 cells)
 NOT_ENVELOPE_CODE = ("cli.py", "cli/", "plot.py", "evidence.py", "evidence/", "records.py", "records/", "report/",
-                     "campaign/", "train/", "audit.py", "onnx_policy.py", "onnx_policy/")
+                     "campaign/", "train/", "audit.py", "onnx_policy.py", "onnx_policy/",
+                     "analysis/envelope/render.py")
 #: with a learned policy in the loop its loading and acting code counts too
 NOT_POLICY_ENVELOPE_CODE = tuple(x for x in NOT_ENVELOPE_CODE if x not in ("train/", "onnx_policy.py", "onnx_policy/"))
 

@@ -119,7 +119,9 @@ def plot_envelope(result: EnvelopeResult, path: str | Path) -> Path:
                 ax.set_ylabel("TH [s]", fontsize=7)
     axes[0][-1].legend(handles=[Patch(color=_COLORS[v], label=v.value) for v in VERDICTS], loc="upper left",
                        bbox_to_anchor=(1.02, 1.0), fontsize=7, frameon=False)
-    fig.suptitle(f"{result.spec_name}: collision within {result.config.horizon_steps * dt:g} s? "
+    who = (f"{result.spec_name}, any policy" if result.policy is None else
+           f"{result.policy['path']} driving, the {result.spec_name} cage {'on' if result.cage else 'OFF'}")
+    fig.suptitle(f"{who}: collision within {result.config.horizon_steps * dt:g} s? "
                  f"(text: collision time / proved-safe time [s])", fontsize=9)
     return save_figure(fig, path)
 
