@@ -121,7 +121,7 @@ def plot_envelope(result: EnvelopeResult, path: str | Path) -> Path:
                        bbox_to_anchor=(1.02, 1.0), fontsize=7, frameon=False)
     who = (f"{result.spec_name}, any policy" if result.policy is None else
            f"{result.policy['path']} driving, the {result.spec_name} cage {'on' if result.cage else 'OFF'}")
-    fig.suptitle(f"{who}: collision within {result.config.horizon_steps * dt:g} s? "
+    fig.suptitle(f"{who}\ncollision within {result.config.horizon_steps * dt:g} s? "
                  f"(text: collision time / proved-safe time [s])", fontsize=9)
     return save_figure(fig, path)
 
