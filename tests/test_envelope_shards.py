@@ -71,7 +71,7 @@ def test_ray_gives_the_same_cells(tmp_path: Path) -> None:
     assert _cells(on_ray) == _cells(local)
 
 
-def test_finished_shards_are_kept_until_the_grid_is_done(tmp_path: Path) -> None:
+def test_finished_shards_are_kept_until_the_grid_is_done(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     spec = specmod.load(TOY / "never_brake.toml")
     grid = mixed_grid()
 
@@ -106,13 +106,8 @@ def test_finished_shards_are_kept_until_the_grid_is_done(tmp_path: Path) -> None
         ran.append(str(params["cells"]))
         return orig(task, params)
 
-    import cageverify.shards as shmod
-
-    shmod.execute = spy  # jobs=1 runs the shards in this process
-    try:
-        run_envelope(spec, grid=grid, config=CFG, cache_dir=tmp_path / "again", shard_cells=1)
-    finally:
-        shmod.execute = orig
+    monkeypatch.setattr(shards, "execute", spy)  # jobs=1 runs the shards in this process
+    run_envelope(spec, grid=grid, config=CFG, cache_dir=tmp_path / "again", shard_cells=1)
     assert len(ran) == 3  # the tampered one and the two never run
 
 

@@ -254,7 +254,7 @@ def invariant(
     from cageverify.io import atomic_write_text
 
     if out is not None:
-        ensure_output_dir(out.parent if str(out.parent) else Path("."), "--out")
+        ensure_output_dir(out.parent, "--out")
     try:
         cages = specmod.resolve(spec)
         mus, ds = parse_list(frictions, "--frictions"), parse_list(decels, "--decels")

@@ -201,10 +201,11 @@ def envelope(evidence_dir: str | Path, result_json_path: str | Path, summary: Ma
     about: dict[str, Path] = {"spec": spec_file(s)}
     rid, title = "EV-envelope", f"Bounded model checking of the caged closed loop ({s.name})"
     if policy is not None:
+        from cageverify.campaign.policies import parse as parse_policy_ref
+
         folder_p = Path(policy["path"])
         weights = folder_p / "policy.json" if folder_p.is_dir() else folder_p
-        label = "-".join(part for part in (folder_p.parent.parent.name, folder_p.parent.name) if part) \
-            if folder_p.name == "policy" else folder_p.stem
+        label = parse_policy_ref(policy["path"]).label  # training/runs/<model>/seed<k>/policy -> <model>/seed<k>
         safe = "".join(ch if ch.isalnum() or ch == "-" else "-" for ch in label)
         rid = f"EV-envelope-{safe}-{'caged' if cage else 'uncaged'}"
         title = (f"Bounded model checking of the closed loop with {label} driving, the {s.name} cage "
