@@ -158,6 +158,10 @@ class InitialBox:
                 "a_host_mps2": iv(self.a_host_mps2)}
 
 
+#: the cross-entropy search's best candidates that the gradient search descends
+GRADIENT_STARTS = 16
+
+
 @dataclass(frozen=True)
 class BmcConfig:
     """How a BMC query is decided. Defaults: 10 s at 25 Hz."""
@@ -172,8 +176,16 @@ class BmcConfig:
     use_z3: bool = True  # False: falsifier and intervals only (fast screening)
     use_intervals: bool = True  # False: no interval-only proof (z3 must prove it)
     search_candidates: int = 1024  # random adversaries tried in the simulator after the obvious ones (0: none)
-    #: rounds of the cross-entropy search after the random one (256 candidates a round; 0: none)
+    #: rounds of the cross-entropy search after the random one (``cem_population`` candidates
+    #: a round, the lead's and the action's sequences constant over ``cem_segments`` stretches;
+    #: 0: none)
     cem_rounds: int = 8
+    cem_population: int = 256
+    cem_segments: int = 6
+    #: [descent steps] of the gradient search from the cross-entropy search's best candidates,
+    #: through the torch backend of the step (0: none; each step is 16 rollouts and their
+    #: gradients, about 1.5 s here)
+    gradient_steps: int = 0
     #: [work units: a box mapped through the step is 1, a pass over the graph 64] work budget
     #: of the paving (0: not tried); 100000 is about 11 s on this project's 2-core machine
     paving_budget: int = 100_000
@@ -206,8 +218,11 @@ class BmcConfig:
         if isinstance(self.search_candidates, bool) or not isinstance(self.search_candidates, int) \
                 or not 0 <= self.search_candidates <= 1_000_000:
             raise BmcInputError(None, "search_candidates", "must be an integer in [0, 1000000]")
-        if isinstance(self.cem_rounds, bool) or not isinstance(self.cem_rounds, int) or not 0 <= self.cem_rounds <= 4096:
-            raise BmcInputError(None, "cem_rounds", "must be an integer in [0, 4096]")
+        for name, low, high in (("cem_rounds", 0, 4096), ("cem_population", 16, 65_536), ("cem_segments", 1, 5000),
+                                ("gradient_steps", 0, 100_000)):
+            x = getattr(self, name)
+            if isinstance(x, bool) or not isinstance(x, int) or not low <= x <= high:
+                raise BmcInputError(None, name, f"must be an integer in [{low}, {high}]")
         if isinstance(self.zonotope_generators, bool) or not isinstance(self.zonotope_generators, int) \
                 or not 4 <= self.zonotope_generators <= 256:
             raise BmcInputError(None, "zonotope_generators", "must be an integer in [4, 256]")
@@ -220,7 +235,8 @@ class BmcConfig:
 def budget_json(cfg: BmcConfig) -> dict[str, Any]:
     """The budgets that decide a verdict (work counts), and the outer guard if any."""
     return {"z3_rlimit": cfg.z3_rlimit, "paving_boxes": cfg.paving_budget, "search_candidates": cfg.search_candidates,
-            "cem_candidates": 256 * cfg.cem_rounds, "zonotope_runs": cfg.zonotope_runs,
+            "cem_candidates": cfg.cem_population * cfg.cem_rounds, "cem_segments": cfg.cem_segments,
+            "gradient_rollouts": GRADIENT_STARTS * cfg.gradient_steps, "zonotope_runs": cfg.zonotope_runs,
             "zonotope_generators": cfg.zonotope_generators,
             "guard_s": cfg.guard_s}
 

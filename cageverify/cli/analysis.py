@@ -6,7 +6,7 @@ import json
 import sys
 from fractions import Fraction
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 
@@ -31,6 +31,18 @@ from cageverify.cli.common import (
 )
 from cageverify.errors import InputError
 from cageverify.io import parse_fraction
+
+
+def with_search(cfg: Any, cem_rounds: int | None, gradient_steps: int) -> Any:
+    """A query's configuration with the CLI's falsifying searches: the envelope's
+    cross-entropy search (512 candidates a round over 10 segments) and the descent asked for."""
+    from dataclasses import replace
+
+    from cageverify.analysis.envelope import ENVELOPE_CONFIG as base
+
+    return replace(cfg, cem_rounds=base.cem_rounds if cem_rounds is None else cem_rounds,
+                   cem_population=base.cem_population, cem_segments=base.cem_segments,
+                   gradient_steps=gradient_steps)
 
 
 def envelope(
@@ -58,6 +70,13 @@ def envelope(
                                                       "query, in runs (a run maps one cell through the horizon; "
                                                       "a cell that fails is split): default 32; 0: not tried.",
                                                       min=0)] = None,
+    cem_rounds: Annotated[int | None, typer.Option("--cem-rounds", help="Rounds of the cross-entropy search per "
+                                                   "query, 512 candidates each (default 24; 0: none).",
+                                                   min=0, max=4096)] = None,
+    gradient_steps: Annotated[int, typer.Option("--gradient-steps", help="Gradient-descent steps per query from the "
+                                                "cross-entropy search's 16 best candidates, through the torch "
+                                                "backend of the step (default 0: none; about 1.5 s a step).",
+                                                min=0, max=100_000)] = 0,
     guard: Annotated[float | None, typer.Option("--guard", help="Outer wall-clock guard per query, in seconds (default: "
                                                 "none). A verdict it cuts short is unknown and flagged not "
                                                 "reproducible.", min=0.01, max=1e6,
@@ -103,9 +122,11 @@ def envelope(
                 ("v", "th", "closing", "mu", "decel")
             vals = parse_ranges(at, "--at", keys, optional=("a",), ranged=("v", "th", "gap", "closing", "a", "decel"))
             d = bmcmod.BmcConfig()
-            cfg = replace(d, horizon_steps=steps, z3_rlimit=d.z3_rlimit if z3_rlimit is None else z3_rlimit,
-                          paving_budget=d.paving_budget if paving_budget is None else paving_budget, guard_s=guard,
-                          zonotope_runs=d.zonotope_runs if zonotope_runs is None else zonotope_runs)
+            cfg = with_search(replace(d, horizon_steps=steps, z3_rlimit=d.z3_rlimit if z3_rlimit is None else z3_rlimit,
+                                      paving_budget=d.paving_budget if paving_budget is None else paving_budget,
+                                      guard_s=guard,
+                                      zonotope_runs=d.zonotope_runs if zonotope_runs is None else zonotope_runs),
+                              cem_rounds, gradient_steps)
             box = bmcmod.InitialBox(v_host_mps=vals["v"], closing_mps=vals["closing"],
                                     a_host_mps2=vals.get("a", (Fraction(0), Fraction(0))),
                                     gap_m=vals.get("gap"), time_headway_s=vals.get("th"))
@@ -145,9 +166,12 @@ def envelope(
                 friction=dflt.friction if frictions is None else parse_list(frictions, "--frictions"),
                 lead_decel_mps2=dflt.lead_decel_mps2 if decels is None else parse_list(decels, "--decels"))
             base = envmod.ENVELOPE_CONFIG
-            cfg = replace(base, horizon_steps=steps, z3_rlimit=base.z3_rlimit if z3_rlimit is None else z3_rlimit,
-                          paving_budget=base.paving_budget if paving_budget is None else paving_budget,
-                          guard_s=guard, zonotope_runs=base.zonotope_runs if zonotope_runs is None else zonotope_runs)
+            cfg = with_search(replace(base, horizon_steps=steps,
+                                      z3_rlimit=base.z3_rlimit if z3_rlimit is None else z3_rlimit,
+                                      paving_budget=base.paving_budget if paving_budget is None else paving_budget,
+                                      guard_s=guard,
+                                      zonotope_runs=base.zonotope_runs if zonotope_runs is None else zonotope_runs),
+                              cem_rounds, gradient_steps)
             with progress_bar("envelope cells", quiet=json_out) as progress:
                 result = envmod.run_envelope(cages, grid=grid, config=cfg, out_dir=out_dir, jobs=jobs,
                                              use_cache=cache, progress=progress, backend=backend, address=address,

@@ -20,7 +20,7 @@ import numpy as np
 
 from cageverify.analysis.bmc.counterexample import Counterexample, box_state_floats
 from cageverify.analysis.bmc.falsifiers import simulator
-from cageverify.analysis.query import InitialBox, LeadBounds
+from cageverify.analysis.query import BmcConfig, InitialBox, LeadBounds
 from cageverify.sim.dynamics import VehicleParams
 from cageverify.sim.scenario import Scenario
 from cageverify.spec import CageSpec
@@ -47,6 +47,23 @@ class CemBudget:
         return self.population * self.rounds
 
 
+def cem_budget(cfg: BmcConfig) -> CemBudget:
+    """The search's budget of a query's configuration (its elite 3/32 of a round)."""
+    return CemBudget(population=cfg.cem_population, rounds=cfg.cem_rounds,
+                     elite=max(2, cfg.cem_population * 3 // 32), segments=cfg.cem_segments)
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """One point of the search space: the start as u in [0, 1]^4 over the box (speed,
+    closing speed, gap or headway, acceleration) and one action and one lead acceleration
+    per step."""
+
+    u: tuple[float, float, float, float]
+    actions: tuple[float, ...]
+    lead_accels_mps2: tuple[float, ...]
+
+
 @dataclass(frozen=True)
 class CemOutcome:
     """What the search found: a counterexample (or None), the candidates it simulated,
@@ -57,6 +74,8 @@ class CemOutcome:
     candidates: int
     min_ttc_s: float
     rounds: int
+    #: the last round's best candidates, best first, for a descent to start from (empty on a hit)
+    elite: tuple[Candidate, ...] = ()
 
 
 #: the closing speed below which a time to collision is taken at this speed [m/s]
@@ -79,7 +98,7 @@ def _starts(box: InitialBox, u: np.ndarray) -> list[tuple[float, float, float, f
     return out
 
 
-def _simulate(env: Any, starts: list[tuple[float, float, float, float]], friction: float, lead: np.ndarray,
+def simulate(env: Any, starts: list[tuple[float, float, float, float]], friction: float, lead: np.ndarray,
               act: np.ndarray, dt: float, policy: Any = None) -> tuple[np.ndarray, np.ndarray]:
     """Run every candidate to the horizon: its smallest time to collision and its collision
     step (-1: none). With ``policy`` (observations -> actions) the policy drives, and
@@ -106,6 +125,12 @@ def _simulate(env: Any, starts: list[tuple[float, float, float, float]], frictio
         if env.done.all():
             break
     return np.where(hit > 0, -np.inf, ttc), hit
+
+
+def candidates_from(u: np.ndarray, actions: np.ndarray, lead: np.ndarray) -> list[Candidate]:
+    """Candidates from arrays: u (N x 4), per-step actions and lead accelerations (N x n)."""
+    return [Candidate(tuple(float(z) for z in u[i]), tuple(float(z) for z in actions[i]),  # type: ignore[arg-type]
+                      tuple(float(z) for z in lead[i])) for i in range(len(u))]
 
 
 def cem_falsify(spec: CageSpec, box: InitialBox, friction: Fraction, *, lead: LeadBounds | None = None,
@@ -140,7 +165,7 @@ def cem_falsify(spec: CageSpec, box: InitialBox, friction: Fraction, *, lead: Le
         starts = _starts(box, x[:, :4])
         lead_seq = x[:, 4:4 + k][:, stretch]
         act_seq = x[:, 4 + k:][:, stretch].copy()
-        gaps, hit = _simulate(env, starts, float(friction), lead_seq, act_seq, dt, policy)
+        gaps, hit = simulate(env, starts, float(friction), lead_seq, act_seq, dt, policy)
         best = min(best, float(gaps.min()))
         found = [(int(hit[i]), i) for i in range(m) if hit[i] > 0]
         if found:
@@ -151,10 +176,12 @@ def cem_falsify(spec: CageSpec, box: InitialBox, friction: Fraction, *, lead: Le
                                  f"cross-entropy search (seed {seed}, round {r + 1}, candidate {i}"
                                  + (", the policy driving" if policy is not None else "") + ")", dt)
             return CemOutcome(cex, (r + 1) * m, best, r + 1)
-        elite = x[np.argsort(gaps, kind="stable")[:b.elite]]
+        ranked = np.argsort(gaps, kind="stable")[:b.elite]
+        elite = x[ranked]
+        last = candidates_from(x[ranked, :4], act_seq[ranked], lead_seq[ranked])
         mean = elite.mean(axis=0)
         std = np.maximum(elite.std(axis=0), 1e-3 * (hi - lo))  # never collapse to a point
-    return CemOutcome(None, b.rounds * m, best, b.rounds)
+    return CemOutcome(None, b.rounds * m, best, b.rounds, tuple(last))
 
 
-__all__ = ["CemBudget", "CemOutcome", "cem_falsify"]
+__all__ = ["Candidate", "CemBudget", "CemOutcome", "candidates_from", "cem_budget", "cem_falsify", "simulate"]

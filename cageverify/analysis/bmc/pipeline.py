@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from cageverify.analysis import paving
-from cageverify.analysis.bmc.cem import CemBudget, cem_falsify
+from cageverify.analysis.bmc.cem import cem_budget, cem_falsify
 from cageverify.analysis.bmc.counterexample import (
     Counterexample,
     CounterexampleReplay,
@@ -27,9 +27,11 @@ from cageverify.analysis.bmc.counterexample import (
 )
 from cageverify.analysis.bmc.encoding import TransitionSystem
 from cageverify.analysis.bmc.falsifiers import falsify, search_falsify
+from cageverify.analysis.bmc.gradient import GradientBudget, gradient_falsify
 from cageverify.analysis.bmc.unrolling import counterexample_from_model, decide
 from cageverify.analysis.enclosure import interval_step
 from cageverify.analysis.query import (
+    GRADIENT_STARTS,
     INPUTS,
     STATE,
     BmcConfig,
@@ -223,7 +225,7 @@ def bmc(spec: CageSpec, box: InitialBox, friction: object, *, lead: LeadBounds |
             return done(ProofVerdict.ERROR, proved=0, method="search", cex=cex, rep=rep,
                         reason=f"the random search's collision does not replay: {rep.reason}")
     if cfg.falsify and cfg.cem_rounds > 0:  # an optimising search where the random one found nothing
-        got = cem_falsify(spec, box, mu, lead=lb, params=p, horizon_steps=n, budget=CemBudget(rounds=cfg.cem_rounds),
+        got = cem_falsify(spec, box, mu, lead=lb, params=p, horizon_steps=n, budget=cem_budget(cfg),
                           seed=query_seed(spec, box, mu, lb))
         work["cem_candidates"] = got.candidates
         if got.counterexample is not None:
@@ -232,6 +234,16 @@ def bmc(spec: CageSpec, box: InitialBox, friction: object, *, lead: LeadBounds |
                 return done(ProofVerdict.REFUTED, proved=0, method="cem", cex=got.counterexample, rep=rep)
             return done(ProofVerdict.ERROR, proved=0, method="cem", cex=got.counterexample, rep=rep,
                         reason=f"the cross-entropy search's collision does not replay: {rep.reason}")
+        if cfg.gradient_steps > 0 and got.elite:  # descend from the search's best candidates
+            gd = gradient_falsify(spec, box, mu, got.elite, lead=lb, params=p,
+                                  budget=GradientBudget(starts=GRADIENT_STARTS, steps=cfg.gradient_steps))
+            work["gradient_rollouts"] = gd.rollouts
+            if gd.counterexample is not None:
+                rep = replayed(gd.counterexample)
+                if rep.verdict is ProofVerdict.REFUTED:
+                    return done(ProofVerdict.REFUTED, proved=0, method="gradient", cex=gd.counterexample, rep=rep)
+                return done(ProofVerdict.ERROR, proved=0, method="gradient", cex=gd.counterexample, rep=rep,
+                            reason=f"the gradient search's collision does not replay: {rep.reason}")
     if cfg.zonotope_runs > 1 and not box.is_point:  # the cell refined, after the searches found nothing
         got_z = zonotope(cfg.zonotope_runs - 1)
         if got_z is not None:

@@ -25,14 +25,16 @@ def render_summary(result: EnvelopeResult) -> str:
     cfg = result.config
     if result.policy is None:
         who = f"envelope of {result.spec_name}: {len(result.cells)} {cell_word}, any policy"
-        budget = (f"per cell: {cfg.search_candidates} random adversaries, {256 * cfg.cem_rounds} cross-entropy "
-                  f"candidates, {cfg.zonotope_runs} zonotope runs, paving {cfg.paving_budget} boxes, z3 "
+        descent = f", {cfg.gradient_steps} gradient-descent steps" if cfg.gradient_steps else ""
+        budget = (f"per cell: {cfg.search_candidates} random adversaries, "
+                  f"{cfg.cem_population * cfg.cem_rounds} cross-entropy candidates ({cfg.cem_segments} segments)"
+                  f"{descent}, {cfg.zonotope_runs} zonotope runs, paving {cfg.paving_budget} boxes, z3 "
                   f"{cfg.z3_rlimit} resource units")
     else:
         who = (f"envelope of {result.policy['path']} driving, the {result.spec_name} cage "
                f"{'on' if result.cage else 'OFF'}: {len(result.cells)} {cell_word}")
         budget = (f"per cell: {cfg.zonotope_runs} zonotope runs with the policy's network in the loop, "
-                  f"{256 * cfg.cem_rounds} cross-entropy candidates for the lead with the policy driving")
+                  f"{cfg.cem_population * cfg.cem_rounds} cross-entropy candidates for the lead with the policy driving")
     lines = [
         who,
         f"horizon {n} steps ({n * dt:g} s), lead acceleration in [-decel, {fmt(g.lead_a_max_mps2)}] m/s^2, {budget}",

@@ -40,6 +40,7 @@ from cageverify.analysis.envelope.grid import (
     EnvelopeCell,
     EnvelopeGrid,
     EnvelopeResult,
+    config_from_json,
     config_json,
     default_cache_dir,
     envelope_digest,
@@ -129,8 +130,7 @@ def cells_task(params: Mapping[str, Any], work_dir: Path) -> dict[str, Any]:
     logging.getLogger("cageverify").setLevel(logging.WARNING)
     spec = spec_from_json(params["spec"])
     grid = EnvelopeGrid.from_json(params["grid"])
-    cfg = params["config"]
-    config = BmcConfig(**{**cfg, "margin_m": Fraction(cfg["margin_m"])})
+    config = config_from_json(params["config"])
     vehicle = VehicleParams(**{k: Fraction(v) for k, v in params["vehicle"].items()})
     policy = None if params["policy"] is None else _load_policy(params["policy"])
     all_cells = grid.cell_params()
