@@ -81,9 +81,11 @@ def envelope(
                                                 "none). A verdict it cuts short is unknown and flagged not "
                                                 "reproducible.", min=0.01, max=1e6,
                                                 callback=refuse_non_finite)] = None,
-    policy: Annotated[Path | None, typer.Option("--policy", help="A shipped policy folder to put in the loop "
-                                                "instead of the adversarial policy, for one --at cell or the "
-                                                "grid (feed-forward networks: the shallow actors).")] = None,
+    policy: Annotated[Path | None, typer.Option("--policy", help="A policy to put in the loop instead of the "
+                                                "adversarial policy, for one --at cell or the grid: a shipped "
+                                                "policy folder or an ONNX controller's card (or its .onnx with the "
+                                                "card beside it); feed-forward networks only (the shallow actors, "
+                                                "ONNX MLPs).")] = None,
     cage_on: Annotated[bool, typer.Option("--cage/--no-cage", help="With --policy: the cage on (default) or off.")
                        ] = True,
     speeds: Annotated[str | None, typer.Option(help="The grid's host speeds [m/s], comma-separated "
@@ -135,12 +137,9 @@ def envelope(
             # counterexample is for some limit in the range, as for every ranged key)
             mu, decel = vals["mu"][0], vals["decel"][1]
             if policy is not None:
-                from cageverify.analysis.bmc.policy import bmc_policy
-                from cageverify.analysis.reach.network import from_policy
-                from cageverify.train.export import load_policy
+                from cageverify.analysis.bmc.policy import bmc_policy, load_loop_policy
 
-                loaded = load_policy(policy)
-                from_policy(loaded, policy / "policy.json" if policy.is_dir() else policy)  # refused: the file named
+                loaded = load_loop_policy(policy)  # a network it cannot bound refused: the file named
                 res = bmc_policy(cages, box, mu, loaded, cage=cage_on,
                                  lead=bmcmod.LeadBounds(a_min_mps2=-decel), config=cfg,
                                  replay_dir=out_dir / "counterexample")

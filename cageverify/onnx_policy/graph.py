@@ -474,6 +474,16 @@ class OnnxGraph:
         return cls(model, path)
 
     @property
+    def nodes(self) -> tuple[_Node, ...]:
+        """The nodes in the order they run (a topological order of the graph)."""
+        return tuple(self._order)
+
+    @property
+    def constants(self) -> Mapping[str, Array]:
+        """The initializers by name, in their own element types."""
+        return dict(self._consts)
+
+    @property
     def input_names(self) -> tuple[str, ...]:
         return tuple(i.name for i in self.inputs)
 

@@ -24,13 +24,14 @@ from cageverify.analysis.interval import Interval
 from cageverify.analysis.query import (
     INPUTS,
     BmcConfig,
+    BmcInputError,
     InitialBox,
     LeadBounds,
     budget_json,
     check_friction,
     query_seed,
 )
-from cageverify.analysis.reach import network
+from cageverify.analysis.reach import network, onnx_net
 from cageverify.analysis.reach import prove as reach
 from cageverify.analysis.reach.zonotope import PolicyInLoop
 from cageverify.analysis.step_graph import trace_observation, trace_step
@@ -40,11 +41,48 @@ from cageverify.sim.loop import RewardParams
 from cageverify.spec import CageSpec
 
 
+def load_loop_policy(path: str | Path) -> Any:
+    """A policy to put in the loop, as ``evaluate`` takes it: a shipped policy folder (or its
+    policy.json), or an ONNX controller (its card, or the .onnx with the card beside it).
+    A network the loop's proofs cannot bound is refused here, in one line naming the file."""
+    p = Path(path)
+    if p.suffix in (".toml", ".onnx"):
+        from cageverify.onnx_policy import load_onnx_policy
+
+        loaded: Any = load_onnx_policy(p)
+    elif p.is_dir() or p.name == "policy.json":
+        from cageverify.train.export import load_policy
+
+        loaded = load_policy(p)
+        p = p / "policy.json" if p.is_dir() else p
+    else:
+        raise BmcInputError(p, None, "not a policy folder, policy.json, ONNX card (.toml) or .onnx file")
+    loop_network(loaded, p)
+    return loaded
+
+
+def loop_network(policy: Any, source: str | Path | None = None) -> network.FeedForward:
+    """The network of a loaded policy, bounded in the loop: a shipped actor's layers, or an
+    ONNX controller's graph with its card's mappings (:func:`onnx_net.from_onnx`)."""
+    from cageverify.onnx_policy import OnnxPolicy
+
+    if isinstance(policy, OnnxPolicy):
+        return onnx_net.from_onnx(policy)
+    return network.from_policy(policy, source)
+
+
+def policy_name(policy: Any) -> str:
+    """The name a policy's card gives it (a shipped policy's policy.json, an ONNX card)."""
+    card = policy.card
+    name = card.get("name") if isinstance(card, dict) else (card.name or Path(card.model_path).stem)
+    return str(name or "policy")
+
+
 def bmc_policy(spec: CageSpec, box: InitialBox, friction: object, policy: Any, *, cage: bool = True,
                lead: LeadBounds | None = None, params: VehicleParams | None = None, config: BmcConfig | None = None,
                replay_dir: str | Path | None = None) -> BmcResult:
     """Is a collision reachable within ``config.horizon_steps`` with ``policy`` (a loaded
-    shipped policy, :func:`cageverify.train.export.load_policy`) driving? Raises
+    shipped policy or ONNX controller, :func:`load_loop_policy`) driving? Raises
     :class:`~cageverify.analysis.reach.network.NetworkError` for a network it cannot bound."""
     from cageverify.sim.rollout import rollout
     from cageverify.sim.vector import SimConfig
@@ -55,12 +93,12 @@ def bmc_policy(spec: CageSpec, box: InitialBox, friction: object, policy: Any, *
     p = params or VehicleParams()
     mu = check_friction(friction)
     n = cfg.horizon_steps
-    net = network.from_policy(policy)
+    net = loop_network(policy)
     loop = PolicyInLoop(net, trace_observation(RewardParams().th_cap_s))
     graph = trace_step(spec, mu, p, cage=cage)
     inputs = {"action": Interval(-1.0, 1.0), "a_lead": Interval.span(lb.a_min_mps2, lb.a_max_mps2)}
     assert set(inputs) == set(INPUTS)
-    card = {"name": str(policy.card.get("name", "policy")), "weights_sha256": policy.fingerprint()}
+    card = {"name": policy_name(policy), "weights_sha256": policy.fingerprint()}
     work: dict[str, int] = {}
     stats: dict[str, Any] = {}
 
@@ -102,4 +140,4 @@ def bmc_policy(spec: CageSpec, box: InitialBox, friction: object, policy: Any, *
                 reason=f"{reason}; the cross-entropy search with the policy driving found no collision")
 
 
-__all__ = ["bmc_policy"]
+__all__ = ["bmc_policy", "load_loop_policy", "loop_network", "policy_name"]

@@ -83,24 +83,21 @@ def spec_from_json(doc: Mapping[str, Any]) -> CageSpec:
 
 
 def policy_identity(path: str | Path) -> dict[str, str]:
-    """{"path", "class", "sha256"} of a shipped policy folder (or its policy.json), loading it
-    once; a network the zonotope cannot bound is refused here, before any cell runs."""
-    from cageverify.analysis.reach.network import from_policy
+    """{"path", "class", "sha256"} of a policy to put in the loop (a shipped policy folder, its
+    policy.json, or an ONNX controller with its card), loading it once; a network the
+    zonotope cannot bound is refused here, before any cell runs."""
+    from cageverify.analysis.bmc.policy import load_loop_policy
     from cageverify.sim.rollout import policy_fingerprint
-    from cageverify.train.export import load_policy
 
-    p = Path(path)
-    loaded = load_policy(p)
-    from_policy(loaded, p / "policy.json" if p.is_dir() else p)
-    cls, sha = policy_fingerprint(loaded)
-    return {"path": str(p), "class": cls, "sha256": sha}
+    cls, sha = policy_fingerprint(load_loop_policy(path))
+    return {"path": str(path), "class": cls, "sha256": sha}
 
 
 def _load_policy(identity: Mapping[str, str]) -> Any:
+    from cageverify.analysis.bmc.policy import load_loop_policy
     from cageverify.sim.rollout import policy_fingerprint
-    from cageverify.train.export import load_policy
 
-    loaded = load_policy(Path(identity["path"]))
+    loaded = load_loop_policy(identity["path"])
     if policy_fingerprint(loaded) != (identity["class"], identity["sha256"]):
         raise BmcInputError(identity["path"], None, "the policy changed on disk since the envelope started "
                                                     "(its weights' SHA-256 differs)")

@@ -43,9 +43,14 @@ class NetworkError(InputError):
 
 @dataclass(frozen=True)
 class Layer:
+    """activation((weight h + bias) / divisor), the divisor exact (None: 1)."""
+
     weight: np.ndarray  # (out, in) float64
     bias: np.ndarray  # (out,) float64
     activation: str  # "relu", "tanh" or "none"
+    #: per unit, an exact rational the pre-activation is divided by (an ONNX Div by a constant
+    #: whose reciprocal is not a float)
+    divisor: tuple[Fraction, ...] | None = None
 
 
 @dataclass(frozen=True)
@@ -65,6 +70,9 @@ class FeedForward:
                                                        f"a layer of width {width}")
             if not (np.all(np.isfinite(layer.weight)) and np.all(np.isfinite(layer.bias))):
                 raise NetworkError(None, f"layer {k}", "non-finite weights")
+            if layer.divisor is not None and (len(layer.divisor) != layer.weight.shape[0]
+                                              or any(not isinstance(d, Fraction) or d == 0 for d in layer.divisor)):
+                raise NetworkError(None, f"layer {k}", "a divisor must be one non-zero rational per unit")
             width = layer.weight.shape[0]
         if width != 1:
             raise NetworkError(None, "output", f"the network has {width} outputs; a policy has one action")
@@ -79,6 +87,8 @@ class FeedForward:
         h = np.asarray(x, dtype=float) / np.array([float(s) for s in self.scale])
         for layer in self.layers:
             h = h @ layer.weight.T + layer.bias
+            if layer.divisor is not None:
+                h = h / np.array([float(d) for d in layer.divisor])
             if layer.activation == "relu":
                 h = np.maximum(h, 0.0)
             elif layer.activation == "tanh":
@@ -88,7 +98,8 @@ class FeedForward:
 
 def from_policy(policy: Any, source: str | Path | None = None) -> FeedForward:
     """The network of a loaded shipped policy (:func:`cageverify.train.export.load_policy`):
-    its feed-forward ReLU layers and tanh head; an LSTM actor is refused."""
+    its feed-forward ReLU layers and tanh head; an LSTM actor is refused (an ONNX controller
+    with its card: :func:`cageverify.analysis.reach.onnx_net.from_onnx`)."""
     if getattr(policy, "_lstm", None) is not None:
         raise NetworkError(source, "architecture", "the deep actor reads an 8-step window through an LSTM; bounding "
                                                    "an LSTM is not supported (the shallow actors are)")
@@ -109,13 +120,13 @@ def _activate(activation: str, b: Interval) -> Interval:
 
 
 def pre_activation(layer: Layer, j: int, inputs: Sequence[Interval]) -> Interval:
-    """Unit j's pre-activation w_j . x + b_j over enclosures of its inputs (the interval kernel)."""
+    """Unit j's pre-activation (w_j . x + b_j) / d_j over enclosures of its inputs (the interval kernel)."""
     acc = Interval(float(layer.bias[j]), float(layer.bias[j]))
     for k, hk in enumerate(inputs):
         w = float(layer.weight[j, k])
         if w != 0:
             acc = acc + Interval(w, w) * hk
-    return acc
+    return acc if layer.divisor is None else acc.scale(1 / layer.divisor[j])
 
 
 def ibp(net: FeedForward, inputs: Sequence[Interval]) -> Interval:
@@ -184,12 +195,15 @@ def forms_through(net: FeedForward, inputs: Sequence[DenseForm], boxes: Sequence
         pres: list[Interval] = []
         for j in range(W.shape[0]):
             pre = DenseForm(float(cn[j]), Gn[j], float(en[j]))
+            if layer.divisor is not None:
+                pre = F.scale(pre, 1 / layer.divisor[j])
             plain = pre_activation(layer, j, hb)
             pb = meet(pre.bounds(), plain.lo, plain.hi) if pre.finite else plain
             if pb is None:
                 raise InternalError("a unit's two enclosures do not meet")
             if li == len(net.layers) - 1 and crown and li > 0 and all(
-                    h.activation in ("relu", "none") for h in net.layers[:-1]):
+                    h.activation in ("relu", "none") for h in net.layers[:-1]) and all(
+                    h.divisor is None for h in net.layers):
                 pre, pb = _crown_output(net, pre_bounds, act_boxes, c0, G0, e0, pre, pb, column)
             f, b = _unit(layer.activation, pre, pb, column)
             nf.append(f)
@@ -353,7 +367,7 @@ def milp_extreme(net: FeedForward, box: Sequence[tuple[float, float]], sign: flo
             lows.append(-np.inf)
             highs.append(np.inf)
             integ.append(0)
-            coef = {z: -1.0}
+            coef = {z: -1.0 if layer.divisor is None else -float(layer.divisor[j])}  # W x - d z = -b
             for t, pi in enumerate(prev):
                 coef[pi] = coef.get(pi, 0.0) + float(layer.weight[j, t])
             rows.append((coef, -float(layer.bias[j]), -float(layer.bias[j])))  # W x - z = -b
