@@ -29,7 +29,7 @@ sys.path.insert(0, str(ROOT))
 from cageverify import spec as specmod  # noqa: E402
 from cageverify.analysis import bmc, envelope  # noqa: E402
 from cageverify.analysis.bmc import LeadBounds  # noqa: E402
-from cageverify.analysis.bmc.cem import CemBudget, cem_budget, cem_falsify  # noqa: E402
+from cageverify.analysis.bmc.cem import CemBudget, cem_budgets, cem_falsify  # noqa: E402
 from cageverify.analysis.bmc.gradient import GradientBudget, gradient_falsify  # noqa: E402
 from cageverify.analysis.query import GRADIENT_STARTS  # noqa: E402
 
@@ -45,7 +45,7 @@ def main() -> None:
     params = grid.cell_params()
     unknown = [c["index"] for c in doc["cells"] if c["verdict"] == "unknown"][::args.stride]
     spec = specmod.resolve(None)
-    wide = cem_budget(envelope.ENVELOPE_CONFIG)
+    wide = cem_budgets(envelope.ENVELOPE_CONFIG)[-1]
     budgets = {"cross-entropy 8x256x6": CemBudget(), f"cross-entropy {wide.rounds}x{wide.population}x{wide.segments}": wide}
     results: dict[str, list[tuple[bool, float]]] = {"random search": [], **{k: [] for k in budgets}}
     descent = f"+ gradient ({args.gradient_steps} steps)"

@@ -11,10 +11,18 @@ import pytest
 
 from cageverify.analysis.bmc import BmcConfig, InitialBox, LeadBounds, bmc
 from cageverify.analysis.bmc import pipeline as pipe
-from cageverify.analysis.bmc.cem import Candidate, CemBudget, CemOutcome, cem_budget, cem_falsify
+from cageverify.analysis.bmc.cem import (
+    Candidate,
+    CemBudget,
+    CemOutcome,
+    cem_budgets,
+    cem_falsify,
+    cem_search,
+)
 from cageverify.analysis.bmc.counterexample import replay
 from cageverify.analysis.bmc.gradient import GradientBudget, gradient_falsify
-from cageverify.analysis.query import BmcInputError
+from cageverify.analysis.envelope import ENVELOPE_CONFIG, EnvelopeGrid
+from cageverify.analysis.query import BmcInputError, query_seed
 from cageverify.prover.engine import ProofVerdict
 from cageverify.spec import load, resolve
 
@@ -59,20 +67,20 @@ def test_bmc_reaches_the_descent_where_the_searches_found_nothing(monkeypatch: p
     spec = load(TOY / "never_brake.toml")
     seen: list[BmcConfig] = []
 
-    def weak_cem(*_a: object, **kw: object) -> CemOutcome:
-        seen.append(kw["budget"])  # type: ignore[arg-type]
+    def weak_cem(*a: object, **_kw: object) -> CemOutcome:
+        seen.append(a[3])  # type: ignore[arg-type]
         return CemOutcome(None, 16, float("inf"), 1, (TIMID,))
 
     monkeypatch.setattr(pipe, "falsify", lambda *_a, **_k: None)
     monkeypatch.setattr(pipe, "search_falsify", lambda *_a, **_k: None)
-    monkeypatch.setattr(pipe, "cem_falsify", weak_cem)
+    monkeypatch.setattr(pipe, "cem_search", weak_cem)
     cfg = BmcConfig(horizon_steps=N, gradient_steps=40, zonotope_runs=0, paving_budget=0, use_z3=False)
     res = bmc(spec, BOX, F(4, 5), lead=LEAD, config=cfg)
     assert res.verdict is ProofVerdict.REFUTED and res.method == "gradient"
     assert res.replay is not None and res.replay.certified is True
     assert 0 < res.work["gradient_rollouts"] <= 16 * 41
     assert res.budget["gradient_rollouts"] == 16 * 40
-    assert seen and seen[0] == cem_budget(cfg)
+    assert seen == [cfg]
     off = bmc(spec, BOX, F(4, 5), lead=LEAD, config=BmcConfig(horizon_steps=N, zonotope_runs=0, paving_budget=0,
                                                                 use_z3=False))
     assert off.verdict is ProofVerdict.UNKNOWN and "gradient_rollouts" not in off.work  # off by default
@@ -99,4 +107,26 @@ def test_budgets_are_checked() -> None:
     for bad in ({"gradient_steps": -1}, {"cem_population": 8}, {"cem_segments": 0}, {"gradient_steps": True}):
         with pytest.raises(BmcInputError, match=next(iter(bad))):
             BmcConfig(**bad)
-    assert cem_budget(BmcConfig()) == CemBudget()  # the query's default search is the one before
+    assert cem_budgets(BmcConfig()) == [CemBudget()]  # the query's default search is the one before
+    assert cem_budgets(BmcConfig(cem_rounds=0)) == []
+    # a larger search runs after the default one, so it refutes whatever the default refutes
+    assert cem_budgets(ENVELOPE_CONFIG) == [CemBudget(), CemBudget(population=512, rounds=24, elite=48, segments=10)]
+    assert cem_budgets(BmcConfig(cem_rounds=2, cem_population=512)) == [
+        CemBudget(rounds=2), CemBudget(population=512, rounds=2, elite=48)]
+
+
+@pytest.mark.slow
+def test_the_larger_search_keeps_what_the_default_refutes() -> None:
+    # cell 410 of the envelope (v 10, TH 2, closing 0, mu 0.8, lead -6): the default search
+    # (8 x 256 x 6) refutes it at step 191; the 24 x 512 x 10 search alone did not
+    grid = EnvelopeGrid()
+    c = grid.cell_params()[410]
+    assert (c["v_host_mps"], c["time_headway_s"], c["closing_mps"], c["friction"], c["lead_decel_mps2"]) == (
+        10, 2, 0, F(4, 5), 6)
+    box, lead = grid.box(c), LeadBounds(a_min_mps2=-c["lead_decel_mps2"], a_max_mps2=grid.lead_a_max_mps2)
+    spec = resolve(None)
+    seed = query_seed(spec, box, c["friction"], lead)
+    default = cem_falsify(spec, box, c["friction"], lead=lead, budget=CemBudget(), seed=seed)
+    assert default.counterexample is not None and default.counterexample.steps == 191
+    got = cem_search(spec, box, c["friction"], ENVELOPE_CONFIG, seed=seed, lead=lead)
+    assert got.counterexample == default.counterexample and got.candidates == default.candidates

@@ -181,7 +181,7 @@ class BmcConfig:
     #: 0: none)
     cem_rounds: int = 8
     cem_population: int = 256
-    cem_segments: int = 6
+    cem_segments: int = 6  # (a larger search runs after the default one: :func:`cem_ladder`)
     #: [descent steps] of the gradient search from the cross-entropy search's best candidates,
     #: through the torch backend of the step (0: none; each step is 16 rollouts and their
     #: gradients, about 1.5 s here)
@@ -232,10 +232,26 @@ class BmcConfig:
             raise BmcInputError(None, "grid_subdivisions", "must be an integer in [1, 64]")
 
 
+#: the query's default cross-entropy search: (population, rounds, segments)
+CEM_DEFAULT = (256, 8, 6)
+
+
+def cem_ladder(cfg: BmcConfig) -> list[tuple[int, int, int]]:
+    """The cross-entropy searches a query runs, in order, as (population, rounds, segments):
+    the default search first (at most ``cem_rounds`` rounds), then the configured one where
+    it differs, so that a larger budget refutes every cell the default refutes (both are
+    seeded by the query) and more."""
+    if cfg.cem_rounds == 0:
+        return []
+    wide = (cfg.cem_population, cfg.cem_rounds, cfg.cem_segments)
+    base = (CEM_DEFAULT[0], min(CEM_DEFAULT[1], cfg.cem_rounds), CEM_DEFAULT[2])
+    return [wide] if wide == base else [base, wide]
+
+
 def budget_json(cfg: BmcConfig) -> dict[str, Any]:
     """The budgets that decide a verdict (work counts), and the outer guard if any."""
     return {"z3_rlimit": cfg.z3_rlimit, "paving_boxes": cfg.paving_budget, "search_candidates": cfg.search_candidates,
-            "cem_candidates": cfg.cem_population * cfg.cem_rounds, "cem_segments": cfg.cem_segments,
+            "cem_candidates": sum(pop * rounds for pop, rounds, _ in cem_ladder(cfg)), "cem_segments": cfg.cem_segments,
             "gradient_rollouts": GRADIENT_STARTS * cfg.gradient_steps, "zonotope_runs": cfg.zonotope_runs,
             "zonotope_generators": cfg.zonotope_generators,
             "guard_s": cfg.guard_s}

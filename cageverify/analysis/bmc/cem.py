@@ -20,7 +20,7 @@ import numpy as np
 
 from cageverify.analysis.bmc.counterexample import Counterexample, box_state_floats
 from cageverify.analysis.bmc.falsifiers import simulator
-from cageverify.analysis.query import BmcConfig, InitialBox, LeadBounds
+from cageverify.analysis.query import BmcConfig, InitialBox, LeadBounds, cem_ladder
 from cageverify.sim.dynamics import VehicleParams
 from cageverify.sim.scenario import Scenario
 from cageverify.spec import CageSpec
@@ -47,10 +47,11 @@ class CemBudget:
         return self.population * self.rounds
 
 
-def cem_budget(cfg: BmcConfig) -> CemBudget:
-    """The search's budget of a query's configuration (its elite 3/32 of a round)."""
-    return CemBudget(population=cfg.cem_population, rounds=cfg.cem_rounds,
-                     elite=max(2, cfg.cem_population * 3 // 32), segments=cfg.cem_segments)
+def cem_budgets(cfg: BmcConfig) -> list[CemBudget]:
+    """The searches a query's configuration runs, in order (:func:`~cageverify.analysis.query.cem_ladder`;
+    each elite 3/32 of a round)."""
+    return [CemBudget(population=pop, rounds=rounds, elite=max(2, pop * 3 // 32), segments=seg)
+            for pop, rounds, seg in cem_ladder(cfg)]
 
 
 @dataclass(frozen=True)
@@ -184,4 +185,21 @@ def cem_falsify(spec: CageSpec, box: InitialBox, friction: Fraction, *, lead: Le
     return CemOutcome(None, b.rounds * m, best, b.rounds, tuple(last))
 
 
-__all__ = ["Candidate", "CemBudget", "CemOutcome", "candidates_from", "cem_budget", "cem_falsify", "simulate"]
+def cem_search(spec: CageSpec, box: InitialBox, friction: Fraction, cfg: BmcConfig, *, seed: int,
+               lead: LeadBounds | None = None, params: VehicleParams | None = None, policy: Any = None,
+               cage: bool = True) -> CemOutcome:
+    """The query's cross-entropy searches (:func:`cem_budgets`), each with the query's seed,
+    until one collides: their candidates summed, the last one's elite."""
+    spent, rounds, best = 0, 0, float("inf")
+    out = CemOutcome(None, 0, best, 0)
+    for b in cem_budgets(cfg):
+        out = cem_falsify(spec, box, friction, lead=lead, params=params, horizon_steps=cfg.horizon_steps, budget=b,
+                          seed=seed, policy=policy, cage=cage)
+        spent, rounds, best = spent + out.candidates, rounds + out.rounds, min(best, out.min_ttc_s)
+        if out.counterexample is not None:
+            break
+    return CemOutcome(out.counterexample, spent, best, rounds, out.elite)
+
+
+__all__ = ["Candidate", "CemBudget", "CemOutcome", "candidates_from", "cem_budgets", "cem_falsify", "cem_search",
+           "simulate"]

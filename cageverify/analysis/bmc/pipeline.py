@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from cageverify.analysis import paving
-from cageverify.analysis.bmc.cem import cem_budget, cem_falsify
+from cageverify.analysis.bmc.cem import cem_search
 from cageverify.analysis.bmc.counterexample import (
     Counterexample,
     CounterexampleReplay,
@@ -225,8 +225,7 @@ def bmc(spec: CageSpec, box: InitialBox, friction: object, *, lead: LeadBounds |
             return done(ProofVerdict.ERROR, proved=0, method="search", cex=cex, rep=rep,
                         reason=f"the random search's collision does not replay: {rep.reason}")
     if cfg.falsify and cfg.cem_rounds > 0:  # an optimising search where the random one found nothing
-        got = cem_falsify(spec, box, mu, lead=lb, params=p, horizon_steps=n, budget=cem_budget(cfg),
-                          seed=query_seed(spec, box, mu, lb))
+        got = cem_search(spec, box, mu, cfg, seed=query_seed(spec, box, mu, lb), lead=lb, params=p)
         work["cem_candidates"] = got.candidates
         if got.counterexample is not None:
             rep = replayed(got.counterexample)

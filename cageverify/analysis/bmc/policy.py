@@ -17,7 +17,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from cageverify.analysis.bmc.cem import cem_budget, cem_falsify
+from cageverify.analysis.bmc.cem import cem_search
 from cageverify.analysis.bmc.counterexample import replay, write_counterexample
 from cageverify.analysis.bmc.pipeline import BmcResult
 from cageverify.analysis.interval import Interval
@@ -117,8 +117,8 @@ def bmc_policy(spec: CageSpec, box: InitialBox, friction: object, policy: Any, *
             return done(ProofVerdict.PROVED, proved=n, method="zonotope")
         k = zp.proved_steps
     if cfg.falsify and cfg.cem_rounds > 0:
-        got = cem_falsify(spec, box, mu, lead=lb, params=p, horizon_steps=n, budget=cem_budget(cfg),
-                          seed=query_seed(spec, box, mu, lb), policy=policy, cage=cage)
+        got = cem_search(spec, box, mu, cfg, seed=query_seed(spec, box, mu, lb), lead=lb, params=p, policy=policy,
+                         cage=cage)
         work["cem_candidates"] = got.candidates
         cex = got.counterexample
         if cex is not None:

@@ -119,8 +119,8 @@ class EnvelopeGrid:
 
 
 #: the envelope's BMC defaults: small paving and z3 work budgets, 512 random adversaries, a
-#: cross-entropy search of up to 24 rounds of 512 candidates over 10 segments (it refuted 28
-#: of the 92 cells the 8 x 256 x 6 search had left unknown, at 1-5 s a cell), a cell refined into
+#: cross-entropy search of up to 24 rounds of 512 candidates over 10 segments after the default
+#: 8 x 256 x 6 (what it adds: docs/closed_loop.md), a cell refined into
 #: at most 4 zonotope runs per cell (the grid must fit in minutes; budgets count work, so the
 #: grid's verdicts are the same on any machine under any load)
 ENVELOPE_CONFIG = BmcConfig(z3_rlimit=15_000, paving_budget=6_000, search_candidates=512, zonotope_runs=4,

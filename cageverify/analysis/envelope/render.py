@@ -7,11 +7,22 @@ from fractions import Fraction
 from pathlib import Path
 
 from cageverify.analysis.envelope.grid import VERDICTS, EnvelopeResult
+from cageverify.analysis.query import BmcConfig, cem_ladder
 from cageverify.prover.engine import ProofVerdict
 
 
 def fmt(x: Fraction) -> str:
     return f"{float(x):g}"
+
+
+def cem_words(cfg: BmcConfig) -> str:
+    """The cross-entropy searches of a configuration, in words."""
+    ladder = cem_ladder(cfg)
+    if not ladder:
+        return "no cross-entropy search"
+    cands = " + ".join(str(pop * rounds) for pop, rounds, _ in ladder)
+    segs = " and ".join(str(seg) for _, _, seg in ladder)
+    return f"{cands} cross-entropy candidates ({segs} segments)"
 
 
 def render_summary(result: EnvelopeResult) -> str:
@@ -26,15 +37,14 @@ def render_summary(result: EnvelopeResult) -> str:
     if result.policy is None:
         who = f"envelope of {result.spec_name}: {len(result.cells)} {cell_word}, any policy"
         descent = f", {cfg.gradient_steps} gradient-descent steps" if cfg.gradient_steps else ""
-        budget = (f"per cell: {cfg.search_candidates} random adversaries, "
-                  f"{cfg.cem_population * cfg.cem_rounds} cross-entropy candidates ({cfg.cem_segments} segments)"
+        budget = (f"per cell: {cfg.search_candidates} random adversaries, {cem_words(cfg)}"
                   f"{descent}, {cfg.zonotope_runs} zonotope runs, paving {cfg.paving_budget} boxes, z3 "
                   f"{cfg.z3_rlimit} resource units")
     else:
         who = (f"envelope of {result.policy['path']} driving, the {result.spec_name} cage "
                f"{'on' if result.cage else 'OFF'}: {len(result.cells)} {cell_word}")
         budget = (f"per cell: {cfg.zonotope_runs} zonotope runs with the policy's network in the loop, "
-                  f"{cfg.cem_population * cfg.cem_rounds} cross-entropy candidates for the lead with the policy driving")
+                  f"{cem_words(cfg)} for the lead with the policy driving")
     lines = [
         who,
         f"horizon {n} steps ({n * dt:g} s), lead acceleration in [-decel, {fmt(g.lead_a_max_mps2)}] m/s^2, {budget}",
