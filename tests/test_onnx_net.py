@@ -221,3 +221,14 @@ def test_cli_envelope_takes_an_onnx_card(tmp_path: Path) -> None:
     r = CliRunner().invoke(app, ["envelope", "--policy", str(bad), "--at", "v=20,th=2,closing=0,mu=0.8,decel=3",
                                  "-o", str(tmp_path / "bad")])
     assert r.exit_code == 2 and "input.window" in r.output and "Traceback" not in r.output
+
+
+def test_cli_refuses_a_descent_with_a_policy_driving(tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from cageverify.cli import app
+
+    r = CliRunner().invoke(app, ["envelope", "--policy", str(EXAMPLES / "acc_linear.card.toml"), "--at",
+                                 "v=20,th=2,closing=0,mu=0.8,decel=3", "--gradient-steps", "3",
+                                 "-o", str(tmp_path / "x")])
+    assert r.exit_code == 2 and "--gradient-steps" in r.output and len(r.output.strip().splitlines()) == 1

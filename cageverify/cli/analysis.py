@@ -118,6 +118,9 @@ def envelope(
     ensure_output_dir(out_dir, "--out")
     steps = max(1, round(horizon * 25))  # the paper's 25 Hz
     try:
+        if policy is not None and gradient_steps:
+            raise InputError(None, "--gradient-steps", "not with --policy: the policy chooses the actions, and the "
+                                                       "lead's sequence is searched by the cross-entropy search")
         cages = specmod.resolve(spec)
         if at is not None:
             keys = ("v", "gap", "closing", "mu", "decel") if "gap=" in at.replace(" ", "") else \
